@@ -1,7 +1,153 @@
-"""The ``dagcraft`` command line."""
+"""The ``dagcraft`` command line: argument parsing only; each command calls a typed function."""
 
 from __future__ import annotations
 
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from dagcraft.yamlpos import ConfigError
+
+log = logging.getLogger("dagcraft")
+
+
+def _world_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--world", type=Path, default=None, help="world spec YAML (default: worlds/thesis.yaml)"
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dagcraft", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser(
+        "demo", help="the main job for now: a short random-action simulation rendered to a GIF"
+    )
+    _world_arg(p)
+    p.add_argument("--out", type=Path, default=Path("runs/demo/episode.gif"))
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--seed", type=int, default=0)
+
+    p = sub.add_parser("render", help="render an episode of the world to a GIF")
+    _world_arg(p)
+    p.add_argument("--out", type=Path, default=Path("episode.gif"))
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--every", type=int, default=1, help="keep every N-th frame")
+    p.add_argument("--policy", default="random", choices=["random"])
+
+    p = sub.add_parser("world", help="validate a world spec and print what it derives")
+    p.add_argument("file", type=Path, nargs="?", default=None)
+
+    bench = sub.add_parser("bench", help="benchmarks (print numbers)")
+    bsub = bench.add_subparsers(dest="bench", required=True)
+    p = bsub.add_parser("sim", help="simulator throughput with random actions")
+    _world_arg(p)
+    p.add_argument("--envs", type=int, default=1024)
+    p.add_argument("--seconds", type=float, default=5.0)
+    p.add_argument("--obs-mode", default="hrl", choices=["hrl", "mixing"])
+    p.add_argument("--enemy-mode", default=None, choices=["dynamic", "static"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    return parser
+
 
 def main(argv: list[str] | None = None) -> int:
-    return 0
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return _dispatch(args)
+    except ConfigError as exc:
+        log.error("%s", exc)
+        return 2
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    from dagcraft.world import load_world
+
+    if args.command in ("demo", "render"):
+        from dagcraft.services.sim.render import render_episode
+
+        spec = load_world(args.world)
+        if args.command == "demo":
+            log.info(
+                "demo: until training with all services lands, `make run` runs a short "
+                "random-action simulation of world '%s' and renders it",
+                spec.name,
+            )
+            summary = render_episode(spec, args.out, steps=args.steps, seed=args.seed, every=2)
+        else:
+            summary = render_episode(
+                spec,
+                args.out,
+                steps=args.steps,
+                seed=args.seed,
+                every=args.every,
+                policy=args.policy,
+            )
+        log.info("wrote %s (%d frames, %d steps, items at the end: %s)", summary["path"],
+                 summary["frames"], summary["steps"], ", ".join(summary["items"]) or "none")  # fmt: skip
+        return 0
+
+    if args.command == "world":
+        spec = load_world(args.file)
+        print(json.dumps(describe_world(spec), indent=2))
+        return 0
+
+    if args.command == "bench" and args.bench == "sim":
+        from dagcraft.bench import bench_sim
+
+        spec = load_world(args.world)
+        result = bench_sim(
+            spec,
+            envs=args.envs,
+            seconds=args.seconds,
+            obs_mode=args.obs_mode,
+            enemy_mode=args.enemy_mode,
+            seed=args.seed,
+        )
+        if args.json:
+            print(json.dumps(result))
+        else:
+            for key, value in result.items():
+                print(f"{key:28s} {value}")
+        return 0
+    raise AssertionError(f"unhandled command {args.command}")
+
+
+def describe_world(spec) -> dict:
+    return {
+        "name": spec.name,
+        "grid": [spec.width, spec.height],
+        "agents": spec.n_agents,
+        "items": list(spec.items),
+        "topological_order": list(spec.topo_order),
+        "options": [
+            {
+                "index": o.index,
+                "name": o.name,
+                "target": spec.targets[o.target].display if o.target >= 0 else None,
+                "agents": list(o.agents),
+                "requires": spec.names(o.requires_bits),
+            }
+            for o in spec.options
+        ],
+        "targets": [{"index": t.index, "name": t.name, "display": t.display} for t in spec.targets],
+        "obs_dims": {
+            "mixing": spec.obs_dim_mixing,
+            "hrl": spec.obs_dim_hrl,
+            "state": spec.state_dim,
+        },
+        "d_max": spec.d_max,
+    }
+
+
+if __name__ == "__main__":
+    sys.exit(main())

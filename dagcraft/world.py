@@ -571,18 +571,11 @@ def parse_world(doc: Located) -> WorldSpec:
         inventory_slots=slots,
         normalize_positions=normalize,
         d_max=d_max,
-        source_yaml=_source_text(doc),
+        source_yaml=doc.text,
         source=doc.source,
     )
     _check_reachability(r, spec)
     return spec
-
-
-def _source_text(doc: Located) -> str:
-    try:
-        return Path(doc.source).read_text(encoding="utf-8")
-    except OSError:
-        return ""
 
 
 def _parse_enemy(r: _Reader, top: dict, width: int, height: int, items: list[str]) -> Enemy:

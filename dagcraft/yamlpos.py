@@ -23,6 +23,7 @@ class Located:
     data: Any
     lines: dict[Path_, int]
     source: str
+    text: str = ""
 
     def line(self, path: Path_) -> int | None:
         """The line of ``path``, or of its nearest ancestor that has one."""
@@ -73,8 +74,29 @@ def load_text(text: str, source: str = "<string>") -> Located:
         raise ConfigError(f"{source}{line}: invalid YAML: {exc.problem}") from exc
     except yaml.YAMLError as exc:
         raise ConfigError(f"{source}: invalid YAML: {exc}") from exc
+    if node is not None:
+        _reject_duplicate_keys(node, source, ())
     lines = dict(_walk(node, ())) if node is not None else {}
-    return Located(data=data, lines=lines, source=source)
+    return Located(data=data, lines=lines, source=source, text=text)
+
+
+def _reject_duplicate_keys(node: yaml.Node, source: str, path: Path_) -> None:
+    """PyYAML keeps the last of two equal keys silently; a config with one is an error."""
+    if isinstance(node, yaml.MappingNode):
+        seen: dict[str, int] = {}
+        for key_node, value_node in node.value:
+            key = key_node.value
+            line = key_node.start_mark.line + 1
+            if key in seen:
+                where = format_path((*path, key))
+                raise ConfigError(
+                    f"{source}:{line}: {where}: duplicate key (first at line {seen[key]})"
+                )
+            seen[key] = line
+            _reject_duplicate_keys(value_node, source, (*path, key))
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _reject_duplicate_keys(item, source, (*path, i))
 
 
 def load_file(path: str | Path) -> Located:

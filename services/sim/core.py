@@ -41,6 +41,17 @@ _DY = np.array([-1, 1, 0, 0, 0], dtype=np.intp)
 OBS_MODES = ("hrl", "mixing")
 
 
+def goal_codes(n_targets: int) -> np.ndarray:
+    """The Mixing Board's 3-dim goal embedding, indexed by goal + 1: the binary code of
+    (target index + 1), so it names which goal is active, never where it is; row 0 (all zeros)
+    is "no active goal". Worlds with more than 7 targets spread codes over [0, 1] instead."""
+    n_codes = n_targets + 1
+    codes = (np.arange(n_codes)[:, None] >> np.arange(3)) & 1
+    if n_codes > 8:
+        codes = np.stack([np.arange(n_codes) / (n_codes - 1)] * 3, axis=1)
+    return codes.astype(np.float32)
+
+
 class CraftSim:
     """Vectorized crafting world. Read state from the public arrays; write only ``options``
     (Meta-Controller) or ``goals`` (Mixing Board planner) and call ``step``.
@@ -163,13 +174,7 @@ class CraftSim:
         table[:, :n_items] = (inv[:, None] >> np.arange(n_items)) & 1
         self._inv_vec = table
         self._onehot = np.eye(len(spec.options), dtype=np.float32)
-        # The Mixing Board's 3-dim goal embedding: the binary code of (target index + 1), so it
-        # names which goal is active, never where it is (all zeros: no active goal).
-        n_codes = len(spec.targets) + 1
-        codes = (np.arange(n_codes)[:, None] >> np.arange(3)) & 1
-        if n_codes > 8:  # more targets than 3 bits can name: spread codes over [0, 1]
-            codes = np.stack([np.arange(n_codes) / (n_codes - 1)] * 3, axis=1)
-        self._goal_code = codes.astype(np.float32)
+        self._goal_code = goal_codes(len(spec.targets))
 
         sx = 1.0 / (w - 1) if spec.normalize_positions else 1.0
         sy = 1.0 / (h - 1) if spec.normalize_positions else 1.0
@@ -186,11 +191,15 @@ class CraftSim:
             for cx, cy in e.territory.cells():
                 terr[cy * w + cx] = True
             self._territory = terr
-            enemy_sub = next(s for s in subs if s.target == ENEMY_TARGET)
-            self._enemy_req = spec.bits(enemy_sub.requires)
-            self._enemy_bit = 1 << spec.item_index[enemy_sub.produces]
-            self._enemy_reward = np.float32(enemy_sub.reward)
-            self._enemy_terminal = enemy_sub.terminal
+            enemy_sub = next((s for s in subs if s.target == ENEMY_TARGET), None)
+            if enemy_sub is None:  # an enemy no subtask fights: it only hurts
+                self._enemy_req, self._enemy_bit = -1, 0
+                self._enemy_reward, self._enemy_terminal = np.float32(0.0), False
+            else:
+                self._enemy_req = spec.bits(enemy_sub.requires)
+                self._enemy_bit = 1 << spec.item_index[enemy_sub.produces]
+                self._enemy_reward = np.float32(enemy_sub.reward)
+                self._enemy_terminal = enemy_sub.terminal
             self._armor_bit = 1 << spec.item_index[e.armor_item] if e.armor_item else 0
             self._terr_box = (
                 e.territory.x,
@@ -242,8 +251,40 @@ class CraftSim:
         self.final_length = self.final_length[:0]
         self.final_game_over = self.final_game_over[:0]
 
-    def step(self, actions: np.ndarray) -> None:
-        """Advance every environment one step with ``actions`` of shape (N, A), ints in [0, 5)."""
+    _STATE = ("x", "y", "hp", "ex", "ey", "ehp", "bits", "t", "ep_return", "options", "goals")
+
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> None:
+        """Advance every environment one step with ``actions`` of shape (N, A), ints in [0, 5).
+
+        ``active`` (N,) bool pauses the envs where it is False: their state is left exactly as
+        it was, their reward is 0 and they neither end nor reset (the Meta-Controller pauses
+        envs that await the commander)."""
+        if active is not None and not active.all():
+            paused = np.flatnonzero(~active)
+            saved = [getattr(self, k)[paused].copy() for k in self._STATE]
+            self._step(actions)
+            for k, v in zip(self._STATE, saved, strict=True):
+                getattr(self, k)[paused] = v
+            self.rewards[paused] = 0.0
+            self.terminated[paused] = False
+            self.truncated[paused] = False
+            self.game_over[paused] = False
+            self.gained[paused] = 0
+            if len(self.done_ids):
+                keep = active[self.done_ids]
+                for k in (
+                    "done_ids",
+                    "final_bits",
+                    "final_return",
+                    "final_length",
+                    "final_game_over",
+                ):
+                    setattr(self, k, getattr(self, k)[keep])
+            self.build_obs()
+            return
+        self._step(actions)
+
+    def _step(self, actions: np.ndarray) -> None:
         spec = self.spec
         w = self._w
         x, y, bits = self.x, self.y, self.bits

@@ -1,0 +1,273 @@
+"""In-process training: the one place the sim worker, the commander and the learner are wired
+together for the fast path (``dagcraft train``). The services wire the same parts over the bus.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import time
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dagcraft.services.commander.core import Commander, make_backend
+from dagcraft.services.learner.config import TrainConfig
+from dagcraft.services.learner.mappo import MAPPOLearner
+from dagcraft.services.sim.worker import SimWorker
+from dagcraft.world import WorldSpec, load_world
+
+log = logging.getLogger("dagcraft.train")
+
+
+class EpisodeTracker:
+    """Completion rates over the last ``window`` finished episodes (truncated ones included),
+    first-reach env steps of every subtask, and the 90%-goal crossing."""
+
+    def __init__(self, spec: WorldSpec, window: int = 1000):
+        self.spec = spec
+        self.bits: deque[int] = deque(maxlen=window)
+        self.returns: deque[float] = deque(maxlen=window)
+        self.lengths: deque[int] = deque(maxlen=window)
+        self.episodes = 0
+        self.first_reach: dict[str, int] = {}
+        self.goal_bit = spec.bits(spec.goal_subtasks) if spec.goal_subtasks else 0
+        self.steps_to_goal90: int | None = None
+
+    def add(self, episodes: dict[str, np.ndarray], env_steps: int) -> None:
+        self.bits.extend(int(b) for b in episodes["final_bits"])
+        self.returns.extend(float(r) for r in episodes["final_return"])
+        self.lengths.extend(int(n) for n in episodes["final_length"])
+        self.episodes += len(episodes["final_bits"])
+
+    def rates(self) -> dict[str, float]:
+        if not self.bits:
+            return {s.name: 0.0 for s in self.spec.subtasks}
+        arr = np.fromiter(self.bits, np.int64)
+        return {
+            s.name: float(((arr >> self.spec.item_index[s.produces]) & 1).mean())
+            for s in self.spec.subtasks
+        }
+
+    def goal_rate(self) -> float:
+        if not self.bits or not self.goal_bit:
+            return 0.0
+        arr = np.fromiter(self.bits, np.int64)
+        return float(((arr & self.goal_bit) == self.goal_bit).mean())
+
+    def full(self) -> bool:
+        return len(self.bits) == self.bits.maxlen
+
+    def state_dict(self) -> dict:
+        return {
+            k: getattr(self, k)
+            for k in ("bits", "returns", "lengths", "episodes", "first_reach", "steps_to_goal90")
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for k, v in state.items():
+            setattr(self, k, v)
+
+
+@dataclasses.dataclass
+class Trainer:
+    """The components of an in-process run, wired."""
+
+    cfg: TrainConfig
+    spec: WorldSpec
+    learner: MAPPOLearner
+    worker: SimWorker
+    commander: Commander | None
+    tracker: EpisodeTracker
+    run_dir: Path
+    history: list[dict] = dataclasses.field(default_factory=list)
+    wall_s: float = 0.0
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.run_dir / "checkpoint.pt"
+
+    def save(self) -> Path:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        tmp = self.checkpoint_path.with_suffix(".tmp")
+        torch.save(
+            {
+                "config": dataclasses.asdict(self.cfg),
+                "learner": self.learner.state_dict(),
+                "worker": self.worker.state_dict(),
+                "tracker": self.tracker.state_dict(),
+                "commander": dict(self.commander.counters) if self.commander else {},
+                "wall_s": self.wall_s,
+                "history_len": len(self.history),
+            },
+            tmp,
+        )
+        os.replace(tmp, self.checkpoint_path)  # atomic: a crash never leaves half a checkpoint
+        return self.checkpoint_path
+
+    def load(self, path: Path | None = None) -> None:
+        state = torch.load(path or self.checkpoint_path, weights_only=False)
+        self.learner.load_state_dict(state["learner"])
+        self.worker.load_state_dict(state["worker"])
+        self.tracker.load_state_dict(state["tracker"])
+        if self.commander is not None:
+            self.commander.counters.update(state["commander"])
+        self.wall_s = state["wall_s"]
+
+    def step(self) -> dict[str, Any]:
+        """One update: collect a rollout, train on it, gather the statistics."""
+        t0 = time.perf_counter()
+        ro = self.worker.collect()
+        t1 = time.perf_counter()
+        stats = self.learner.update(ro)
+        self.worker.policy_version = self.learner.version
+        env_steps = self.worker.env_steps
+        self.tracker.add(ro.episodes, env_steps)
+        for name, step in self.worker.first_reach.items():
+            self.tracker.first_reach.setdefault(name, step)
+        rates = self.tracker.rates()
+        goal = self.tracker.goal_rate()
+        if self.tracker.steps_to_goal90 is None and self.tracker.full() and goal >= 0.9:
+            self.tracker.steps_to_goal90 = env_steps
+        dt = time.perf_counter() - t0
+        self.wall_s += dt
+        stats.update(
+            env_steps=env_steps,
+            episodes=self.tracker.episodes,
+            completion=rates,
+            goal_success_rate=goal,
+            mean_episode_return=float(np.mean(self.tracker.returns))
+            if self.tracker.returns
+            else 0.0,
+            env_steps_per_s=ro.real_steps() / dt,
+            rollout_seconds=t1 - t0,
+            policy_lag=self.learner.version - 1 - ro.policy_version,
+            wall_s=self.wall_s,
+            llm_queries=self.worker.controller.counters["queries"],
+            staleness_resets=self.worker.controller.counters["stale"],
+        )
+        self.history.append(stats)
+        return stats
+
+
+def build_trainer(cfg: TrainConfig, spec: WorldSpec | None = None) -> Trainer:
+    cfg.validate()
+    spec = spec or load_world(cfg.world)
+    torch.set_num_threads(cfg.ppo.torch_threads)
+    learner = MAPPOLearner(spec, cfg.ppo, obs_mode="hrl", seed=cfg.seed)
+    worker = SimWorker(spec, cfg, actor=learner.actor)  # in process: acts with the learner's actor
+    commander = None
+    if cfg.mode == "hrl" and cfg.commander.backend != "none":
+        commander = Commander(spec, make_backend(cfg.commander.backend, spec))
+        worker.answer = _direct_answer(commander)
+    run_dir = Path(cfg.run_dir or Path("runs") / cfg.name)
+    return Trainer(
+        cfg, spec, learner, worker, commander, EpisodeTracker(spec, cfg.stats_window), run_dir
+    )
+
+
+def _direct_answer(commander: Commander):
+    def answer(req):
+        ans = commander.answer(
+            req.env_ids, req.request_ids, req.bits, req.options, req.triggers, req.ages
+        )
+        return ans.env_ids, ans.request_ids, ans.options
+
+    return answer
+
+
+def summary_line(s: dict, spec: WorldSpec) -> str:
+    comp = " ".join(f"{name[:4]}:{s['completion'][name]:.0%}" for name in spec.topo_order)
+    return (
+        f"upd {s['update']:4d} | steps {s['env_steps'] / 1e6:6.2f}M | {s['env_steps_per_s'] / 1e3:5.1f}k sps | "
+        f"{comp} | kl {s['approx_kl_max']:.4f}{' STOP' if s['early_stop'] else ''}"
+    )
+
+
+def train(
+    cfg: TrainConfig,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    max_updates: int | None = None,
+    callback: Callable[[Trainer, dict], bool | None] | None = None,
+) -> Trainer:
+    """Train until ``cfg.total_steps`` env steps (or ``max_updates``, or the callback returns
+    True). Writes ``stats.jsonl`` and checkpoints under the run directory."""
+    trainer = build_trainer(cfg)
+    if resume:
+        if not trainer.checkpoint_path.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {trainer.checkpoint_path}")
+        trainer.load()
+        log.info("resumed from %s at update %d (policy version %d, %d env steps)",
+                 trainer.checkpoint_path, trainer.learner.updates, trainer.learner.version,
+                 trainer.worker.env_steps)  # fmt: skip
+    trainer.run_dir.mkdir(parents=True, exist_ok=True)
+    stats_file = (trainer.run_dir / "stats.jsonl").open("a" if resume else "w")
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.total_steps, initial=trainer.worker.env_steps, unit="step", unit_scale=True,
+                   dynamic_ncols=True, leave=False)  # fmt: skip
+    done_updates = 0
+    try:
+        while trainer.worker.env_steps < cfg.total_steps:
+            before = trainer.worker.env_steps
+            s = trainer.step()
+            done_updates += 1
+            stats_file.write(json.dumps(s) + "\n")
+            if bar is not None:
+                bar.update(trainer.worker.env_steps - before)
+            if s["update"] % cfg.log_every == 0:
+                log.info("%s", summary_line(s, trainer.spec))
+            if cfg.checkpoint_every and s["update"] % cfg.checkpoint_every == 0:
+                trainer.save()
+            if (
+                cfg.stop_at_gold_rate is not None
+                and trainer.tracker.full()
+                and s["goal_success_rate"] >= cfg.stop_at_gold_rate
+            ):
+                break
+            if callback is not None and callback(trainer, s):
+                break
+            if max_updates is not None and done_updates >= max_updates:
+                break
+    finally:
+        stats_file.close()
+        if bar is not None:
+            bar.close()
+    trainer.save()
+    return trainer
+
+
+def evaluate(trainer: Trainer, episodes: int = 1000, seed: int = 12345) -> dict[str, Any]:
+    """Freeze the policy and run ``episodes`` fresh episodes, one per env, so that short
+    (successful) episodes are not over-counted; returns the goal rate and per-subtask completion."""
+    cfg = dataclasses.replace(trainer.cfg, num_envs=episodes, seed=seed)
+    worker = SimWorker(trainer.spec, cfg, actor=trainer.learner.actor, seed=seed)
+    if trainer.commander is not None:
+        worker.answer = _direct_answer(trainer.commander)
+    first = np.full(episodes, -1, np.int64)
+    while (first < 0).any():
+        ro = worker.collect(num_steps=64)
+        # episodes are listed in (step, env) order of completion
+        order = np.concatenate([np.flatnonzero(ro.dones[t]) for t in range(ro.num_steps)])
+        for env, bits in zip(order, ro.episodes["final_bits"], strict=True):
+            if first[env] < 0:
+                first[env] = bits
+    spec, goal = trainer.spec, trainer.tracker.goal_bit
+    rates = {
+        s.name: float(((first >> spec.item_index[s.produces]) & 1).mean()) for s in spec.subtasks
+    }
+    return {
+        "episodes": episodes,
+        "goal_rate": float(((first & goal) == goal).mean()),
+        "completion": rates,
+    }

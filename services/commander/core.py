@@ -1,0 +1,125 @@
+"""The commander's core: answers option requests, deduplicating identical states (6.3.3).
+
+A backend decides for one *state*; this core groups the envs of a request batch by state
+(inventory, current options, triggers), asks once per distinct state and broadcasts the
+decision. Plain Python: the commander service (and the in-process trainer) call it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from dagcraft.services.commander.oracle import OraclePlanner
+from dagcraft.world import WorldSpec
+
+# Sources (the values of dagcraft.v1.Source).
+SOURCE_ORACLE, SOURCE_LLM, SOURCE_CACHE, SOURCE_FALLBACK = 1, 2, 3, 4
+
+
+@dataclass(frozen=True)
+class State:
+    """What a decision depends on: one distinct state of a request batch."""
+
+    bits: int
+    options: tuple[int, ...]
+    triggers: tuple[int, ...]
+    ages: tuple[int, ...] = field(compare=False, hash=False, default=())
+
+
+@dataclass
+class Decision:
+    options: tuple[int, ...]
+    source: int
+    reasoning: str = ""
+
+
+class Backend(Protocol):
+    name: str
+
+    def decide(self, states: list[State]) -> list[Decision]: ...
+
+
+class OracleBackend:
+    name = "oracle"
+
+    def __init__(self, spec: WorldSpec):
+        self.planner = OraclePlanner(spec)
+
+    def decide(self, states: list[State]) -> list[Decision]:
+        plans = self.planner.plan(np.array([s.bits for s in states], np.intp))
+        return [Decision(tuple(int(o) for o in p), SOURCE_ORACLE) for p in plans]
+
+
+class FakeBackend:
+    """Scripted decisions for tests: a function of the state, or a fixed answer."""
+
+    name = "fake"
+
+    def __init__(self, spec: WorldSpec, script=None):
+        self.spec = spec
+        self.script = script
+        self.calls: list[State] = []
+
+    def decide(self, states: list[State]) -> list[Decision]:
+        self.calls.extend(states)
+        out = []
+        for s in states:
+            opts = self.script(s) if callable(self.script) else self.script
+            out.append(
+                Decision(tuple(opts) if opts is not None else s.options, SOURCE_LLM, "scripted")
+            )
+        return out
+
+
+@dataclass
+class Answer:
+    env_ids: np.ndarray
+    request_ids: np.ndarray
+    options: np.ndarray  # (k, A)
+    sources: np.ndarray  # (k,)
+    n_states: int  # distinct states asked
+
+
+class Commander:
+    """Groups a request batch by state, asks the backend once per distinct state."""
+
+    def __init__(self, spec: WorldSpec, backend: Backend, *, dedup_triggers: bool = False):
+        self.spec = spec
+        self.backend = backend
+        # The oracle ignores options and triggers; an LLM prompt contains them, so by default
+        # they are part of the state key (dedup_triggers=False keeps them).
+        self.key_on_inventory_only = backend.name == "oracle" or dedup_triggers
+        self.counters = {"requests": 0, "states": 0}
+
+    def answer(self, env_ids, request_ids, bits, options, triggers, ages=None) -> Answer:
+        k = len(env_ids)
+        self.counters["requests"] += k
+        keys: dict[State, list[int]] = {}
+        for i in range(k):
+            if self.key_on_inventory_only:
+                st = State(int(bits[i]), (), ())
+            else:
+                st = State(int(bits[i]), tuple(int(o) for o in options[i]), tuple(int(t) for t in triggers[i]),
+                           tuple(int(a) for a in ages[i]) if ages is not None else ())  # fmt: skip
+            keys.setdefault(st, []).append(i)
+        states = list(keys)
+        decisions = self.backend.decide(states)
+        self.counters["states"] += len(states)
+        out = np.empty((k, self.spec.n_agents), np.intp)
+        src = np.empty(k, np.int8)
+        for st, dec in zip(states, decisions, strict=True):
+            rows = keys[st]
+            out[rows] = dec.options
+            src[rows] = dec.source
+        return Answer(np.asarray(env_ids), np.asarray(request_ids), out, src, len(states))
+
+
+def make_backend(name: str, spec: WorldSpec) -> Backend:
+    if name == "oracle":
+        return OracleBackend(spec)
+    if name == "fake":
+        return FakeBackend(spec)
+    raise ValueError(f"unknown commander backend {name!r}")

@@ -1,0 +1,203 @@
+"""Training configuration: one documented dataclass per part, loaded from YAML.
+
+Defaults: the thesis (Tables 3 and 7, 7.1: 128 envs, clip 0.2, GAE 0.95/0.99, target KL 0.015)
+and the MAPPO/CleanRL reference code where the thesis is silent. Every field has a docstring;
+an unknown key in a config file is an error naming the file, line and key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dagcraft.yamlpos import ConfigError, Located, load_file, load_text
+
+
+@dataclass
+class PPOConfig:
+    lr: float = 5e-4
+    """Adam learning rate (actor and critic)."""
+    num_epochs: int = 4
+    """PPO epochs over each rollout (aborted early by the target-KL guard)."""
+    num_minibatches: int = 4
+    """Minibatches per epoch."""
+    gamma: float = 0.99
+    """Discount factor (thesis 7.1)."""
+    gae_lambda: float = 0.95
+    """GAE lambda (thesis 7.1)."""
+    clip_eps: float = 0.2
+    """Clipped-surrogate epsilon (thesis 7.1)."""
+    vf_coef: float = 0.5
+    """Value-loss coefficient."""
+    ent_coef: float = 0.01
+    """Entropy-bonus coefficient."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip."""
+    target_kl: float | None = 0.015
+    """Abort the remaining epochs once the epoch's mean approx-KL exceeds this (Listing 5); null: off."""
+    norm_adv: bool = True
+    """Normalize advantages per minibatch."""
+    clip_vloss: bool = False
+    """Clip the value loss around the old values (CleanRL option)."""
+    actor_hidden: int = 64
+    """Width of the actor's two tanh hidden layers."""
+    critic_hidden: int = 128
+    """Width of the critic's two tanh hidden layers."""
+    torch_threads: int = 2
+    """torch.set_num_threads for the learner."""
+
+
+@dataclass
+class HRLConfig:
+    stale_steps: int = 150
+    """T_stale: an option running this long without success is stale (IDLE excluded)."""
+    cooldown: int = 50
+    """Steps after a query during which an env raises no new query (triggers wait for it)."""
+    staleness: str = "fixed"
+    """'fixed' (the thesis's 150 steps) or 'progress' (stale only once the potential stopped improving)."""
+    progress_window: int = 50
+    """For staleness='progress': steps without a new best potential before an option counts as stale."""
+    intrinsic_scale: float = 0.05
+    """lambda_intr: scale of the PBRS term toward the option's target (eq. 28)."""
+    success_bonus: float = 1.0
+    """Intrinsic reward when the option succeeds (eq. 29)."""
+    alpha_intr: float = 0.5
+    """Weight of the intrinsic reward in the total (eq. 30)."""
+    reflection: bool = True
+    """Send the counterfactual reflection prompt on staleness (LLM commanders)."""
+
+
+@dataclass
+class CommanderConfig:
+    backend: str = "oracle"
+    """'oracle' (the DAG planner), 'fake' (scripted, tests) or 'none' (sparse baseline)."""
+    timeout_s: float = 30.0
+    """Per-query timeout; on expiry the fallback answers."""
+
+
+@dataclass
+class TrainConfig:
+    name: str = "run"
+    """Run name (also the default run directory under runs/)."""
+    mode: str = "hrl"
+    """'hrl' (Meta-Controller, chapter 6) or 'sparse' (plain MAPPO on the env reward, 7.1 baseline)."""
+    world: str | None = None
+    """World spec file; null: the embedded worlds/thesis.yaml."""
+    enemy_mode: str | None = None
+    """'dynamic' or 'static'; null: the world's."""
+    num_envs: int = 128
+    """Parallel environments (thesis 7.1)."""
+    num_steps: int = 128
+    """Steps per env per rollout (the thesis's 2000 updates over 65.5M steps imply 256)."""
+    total_steps: int = 10_000_000
+    """Env-step budget of a run."""
+    seed: int = 0
+    """Seed of torch, NumPy and the simulator."""
+    stats_window: int = 1000
+    """Finished episodes over which completion rates are computed."""
+    log_every: int = 10
+    """Print a one-line summary every this many updates."""
+    checkpoint_every: int = 50
+    """Save a checkpoint every this many updates (0: only at the end)."""
+    run_dir: str | None = None
+    """Where checkpoints and logs go; null: runs/<name>."""
+    stop_at_gold_rate: float | None = None
+    """Stop once this fraction of the last stats_window episodes got the goal (benchmarks)."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    hrl: HRLConfig = field(default_factory=HRLConfig)
+    commander: CommanderConfig = field(default_factory=CommanderConfig)
+
+    @property
+    def batch_steps(self) -> int:
+        """Env steps per update."""
+        return self.num_envs * self.num_steps
+
+    def validate(self) -> None:
+        checks = [
+            (self.mode in ("hrl", "sparse"), "mode", f"must be 'hrl' or 'sparse', got {self.mode!r}"),
+            (self.num_envs >= 1, "num_envs", "must be >= 1"),
+            (self.num_steps >= 1, "num_steps", "must be >= 1"),
+            (self.ppo.num_minibatches >= 1, "ppo.num_minibatches", "must be >= 1"),
+            (self.ppo.num_epochs >= 1, "ppo.num_epochs", "must be >= 1"),
+            (self.hrl.staleness in ("fixed", "progress"), "hrl.staleness", "must be 'fixed' or 'progress'"),
+            (self.commander.backend in ("oracle", "fake", "none"), "commander.backend",
+             f"unknown backend {self.commander.backend!r}"),
+            (self.enemy_mode in (None, "dynamic", "static"), "enemy_mode", "must be dynamic or static"),
+        ]  # fmt: skip
+        for ok, key, msg in checks:
+            if not ok:
+                raise ConfigError(f"config: {key}: {msg}")
+
+
+def _hints(cls) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(doc: Located, path: tuple, value: Any, hint: Any) -> Any:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(hint)
+        if value is None and type(None) in args:
+            return None
+        hint = next(a for a in args if a is not type(None))
+    if dataclasses.is_dataclass(hint):
+        return _build(doc, path, value, hint)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise doc.error(path, f"expected true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise doc.error(path, f"expected an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise doc.error(path, f"expected a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise doc.error(path, f"expected a string, got {value!r}")
+        return value
+    return value
+
+
+def _build(doc: Located, path: tuple, data: Any, cls):
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise doc.error(path, f"expected a mapping, got {data!r}")
+    hints = _hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        if key not in names:
+            raise doc.error((*path, key), f"unknown key (allowed: {', '.join(sorted(names))})")
+        kwargs[key] = _coerce(doc, (*path, key), value, hints[key])
+    return cls(**kwargs)
+
+
+def parse_config(doc: Located) -> TrainConfig:
+    cfg = _build(doc, (), doc.data, TrainConfig)
+    try:
+        cfg.validate()
+    except ConfigError as exc:
+        key = str(exc).split(": ")[1]
+        raise doc.error(tuple(key.split(".")), str(exc).split(": ", 2)[2]) from None
+    return cfg
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """Load a training config YAML; errors name the file, line and key."""
+    return parse_config(load_file(path))
+
+
+def config_from_text(text: str, source: str = "<string>") -> TrainConfig:
+    return parse_config(load_text(text, source))
+
+
+def to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)

@@ -1,0 +1,160 @@
+"""MAPPO (Yu et al. 2022) with parameter sharing and a centralized critic (CTDE).
+
+``MAPPOLearner.update(rollout)`` reads top to bottom like CleanRL's ppo.py: values of the
+whole rollout in one critic pass, GAE, flatten, epochs x shuffled minibatches of the clipped
+surrogate + value loss - entropy bonus, gradient clipping, and the target-KL guard of the
+thesis (Listing 5): when an epoch's mean approx-KL exceeds ``target_kl`` the remaining epochs
+are skipped and the early stop is counted. Paused transitions (mask False) are left out.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+from torch import nn
+
+from dagcraft.rollout import Rollout, obs_from_state
+from dagcraft.services.learner.config import PPOConfig
+from dagcraft.services.learner.gae import gae
+from dagcraft.services.learner.networks import Actor, Critic
+from dagcraft.services.sim.core import N_ACTIONS
+from dagcraft.world import WorldSpec
+
+
+class MAPPOLearner:
+    def __init__(self, spec: WorldSpec, ppo: PPOConfig, *, obs_mode: str = "hrl", seed: int = 0):
+        self.spec, self.cfg, self.obs_mode = spec, ppo, obs_mode
+        torch.manual_seed(seed)
+        self.n_opt = len(spec.options)
+        obs_dim = spec.obs_dim_hrl if obs_mode == "hrl" else spec.obs_dim_mixing
+        self.actor = Actor(obs_dim, N_ACTIONS, ppo.actor_hidden)
+        self.critic = Critic(
+            spec.state_dim + spec.n_agents * self.n_opt, spec.n_agents, ppo.critic_hidden
+        )
+        self.params = [*self.actor.parameters(), *self.critic.parameters()]
+        self.optimizer = torch.optim.Adam(self.params, lr=ppo.lr, eps=1e-5)
+        self.gen = torch.Generator().manual_seed(seed + 1)
+        self.version = 0  # policy version: +1 per update
+        self.updates = 0
+        self.kl_early_stops = 0
+        self._eye = np.eye(self.n_opt, dtype=np.float32)
+
+    def critic_input(self, state: np.ndarray, options: np.ndarray) -> np.ndarray:
+        """[s || e_o(agent 0) || e_o(agent 1) ...] (eq. 33)."""
+        onehots = self._eye[options].reshape(*options.shape[:-1], -1)
+        return np.concatenate([state, onehots], axis=-1)
+
+    def update(self, ro: Rollout) -> dict:
+        cfg, start = self.cfg, time.perf_counter()
+        t_len, n, a = ro.actions.shape
+        crit_in = torch.from_numpy(self.critic_input(ro.state, ro.options))  # (T+1, N, Sx)
+        with torch.no_grad():
+            values = self.critic(crit_in).numpy()  # (T+1, N, A)
+        dones, masks = ro.dones[..., None], ro.masks[..., None]
+        adv, ret = gae(ro.rewards, values, dones, cfg.gamma, cfg.gae_lambda, masks)
+        # TD errors of the critic (thesis 5.3.2 / Table 9), per agent, over real transitions
+        td = ro.rewards + cfg.gamma * values[1:] * (1.0 - dones) - values[:-1]
+        real = ro.masks.reshape(-1)
+        td_real = td.reshape(-1, a)[real]
+
+        obs = obs_from_state(self.spec, ro.state[:t_len], ro.options[:t_len], self.obs_mode)
+        b_obs = torch.from_numpy(obs.reshape(-1, a, obs.shape[-1])[real])
+        b_act = torch.from_numpy(ro.actions.reshape(-1, a)[real].astype(np.int64))
+        b_logp = torch.from_numpy(ro.logp.reshape(-1, a)[real])
+        b_adv = torch.from_numpy(adv.reshape(-1, a)[real])
+        b_ret = torch.from_numpy(ret.reshape(-1, a)[real])
+        b_val = torch.from_numpy(values[:-1].reshape(-1, a)[real])
+        b_crit = crit_in[:-1].reshape(t_len * n, -1)[torch.from_numpy(real)]
+        size = b_obs.shape[0]
+        mb_size = max(1, size // cfg.num_minibatches)
+
+        kls, clipfracs, early_stop, epochs_run = [], [], False, 0
+        pg_l = v_l = ent = torch.zeros(())
+        for _epoch in range(cfg.num_epochs):
+            perm = torch.randperm(size, generator=self.gen)
+            epoch_kls = []
+            for lo in range(0, size - mb_size + 1, mb_size):
+                mb = perm[lo : lo + mb_size]
+                logp_all = self.actor(b_obs[mb])  # (m, A, 5)
+                new_logp = logp_all.gather(-1, b_act[mb].unsqueeze(-1)).squeeze(-1)
+                logratio = new_logp - b_logp[mb]
+                ratio = logratio.exp()
+                with torch.no_grad():
+                    epoch_kls.append(((ratio - 1) - logratio).mean().item())
+                    clipfracs.append(((ratio - 1.0).abs() > cfg.clip_eps).float().mean().item())
+                mb_adv = b_adv[mb]
+                if cfg.norm_adv:
+                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                pg_l = torch.max(
+                    -mb_adv * ratio, -mb_adv * ratio.clamp(1 - cfg.clip_eps, 1 + cfg.clip_eps)
+                ).mean()
+                ent = -(logp_all.exp() * logp_all).sum(-1).mean()
+                v = self.critic(b_crit[mb])
+                if cfg.clip_vloss:
+                    v_clip = b_val[mb] + (v - b_val[mb]).clamp(-cfg.clip_eps, cfg.clip_eps)
+                    v_l = 0.5 * torch.max((v - b_ret[mb]) ** 2, (v_clip - b_ret[mb]) ** 2).mean()
+                else:
+                    v_l = 0.5 * ((v - b_ret[mb]) ** 2).mean()
+                loss = pg_l - cfg.ent_coef * ent + cfg.vf_coef * v_l
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
+                self.optimizer.step()
+            kls.extend(epoch_kls)
+            epochs_run += 1
+            if cfg.target_kl is not None and float(np.mean(epoch_kls)) > cfg.target_kl:
+                early_stop = True
+                break
+        self.kl_early_stops += early_stop
+        self.updates += 1
+        self.version += 1
+        var_y = float(np.var(b_ret.numpy()))
+        explained = (
+            float("nan") if var_y == 0 else 1.0 - float(np.var((b_ret - b_val).numpy())) / var_y
+        )
+        return {
+            "update": self.updates,
+            "policy_version": self.version,
+            "policy_loss": float(pg_l),
+            "value_loss": float(v_l),
+            "entropy": float(ent),
+            "approx_kl_mean": float(np.mean(kls)) if kls else 0.0,
+            "approx_kl_max": float(np.max(kls)) if kls else 0.0,
+            "clipfrac": float(np.mean(clipfracs)) if clipfracs else 0.0,
+            "early_stop": early_stop,
+            "epochs_run": epochs_run,
+            "kl_early_stops_total": self.kl_early_stops,
+            "explained_variance": explained,
+            "td_error_mean": [float(x) for x in td_real.mean(axis=0)]
+            if len(td_real)
+            else [0.0] * a,
+            "td_error_var": [float(x) for x in td_real.var(axis=0)] if len(td_real) else [0.0] * a,
+            "update_seconds": time.perf_counter() - start,
+            "samples": size,
+        }
+
+    # ---- weights and checkpoints ---------------------------------------------------------------
+    def policy_state(self) -> dict:
+        return {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
+
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "gen": self.gen.get_state(),
+            "version": self.version,
+            "updates": self.updates,
+            "kl_early_stops": self.kl_early_stops,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.gen.set_state(state["gen"])
+        self.version = state["version"]
+        self.updates = state["updates"]
+        self.kl_early_stops = state["kl_early_stops"]

@@ -1,0 +1,184 @@
+"""A sim worker: a shard of environments, the option controller, and the policy that acts.
+
+It steps its environments with the latest policy weights it was given, composes the rewards
+(HRL: the bipartite reward of eq. 28-30; sparse: the environment's), talks to the commander
+through ``request``/``apply`` (in process: a direct call; as a service: messages), and returns
+a compact ``Rollout``. It never touches the optimizer; the learner never touches env internals.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from dagcraft.rollout import Rollout
+from dagcraft.services.learner.config import TrainConfig
+from dagcraft.services.learner.networks import Actor, sample
+from dagcraft.services.sim.core import N_ACTIONS, CraftSim
+from dagcraft.services.sim.options import OptionController, Requests
+from dagcraft.services.sim.shaping import potential
+from dagcraft.world import WorldSpec
+
+# answer(requests) -> (env_ids, request_ids, options (k, A)) or None when the answer comes later
+Answerer = Callable[[Requests], tuple[np.ndarray, np.ndarray, np.ndarray] | None]
+
+
+class SimWorker:
+    def __init__(self, spec: WorldSpec, cfg: TrainConfig, *, worker: int = 0, num_envs: int | None = None,
+                 seed: int | None = None, actor: Actor | None = None):  # fmt: skip
+        self.spec, self.cfg, self.worker = spec, cfg, worker
+        self.hrl = cfg.mode == "hrl"
+        n = num_envs or cfg.num_envs
+        seed = cfg.seed + 1000 * worker if seed is None else seed
+        self.sim = CraftSim(spec, n, obs_mode="hrl", enemy_mode=cfg.enemy_mode, seed=seed)
+        self.sim.reset(seed)
+        self.actor = actor or Actor(spec.obs_dim_hrl, N_ACTIONS, cfg.ppo.actor_hidden)
+        self.policy_version = 0
+        self.gen = torch.Generator().manual_seed(seed)
+        h = cfg.hrl
+        self.controller = OptionController(
+            spec, self.sim.options, stale_steps=h.stale_steps, cooldown=h.cooldown,
+            staleness=h.staleness, progress_window=h.progress_window,
+        )  # fmt: skip
+        if not self.hrl:  # sparse baseline: no commander, every agent's option stays IDLE
+            self.sim.options[:] = spec.idle_index
+            self.sim.build_obs()
+        self._opt_target = np.array([o.target for o in spec.options], np.intp)
+        self._opt_idle = np.array([o.is_idle for o in spec.options], bool)
+        self.answer: Answerer | None = None
+        self.env_steps = 0
+        self.seen_bits = 0  # every item ever gained, for first-reach step counts
+        self.first_reach: dict[str, int] = {}
+
+    # ---- policy ------------------------------------------------------------------------------
+    def load_policy(self, state_dict: dict, version: int) -> None:
+        self.actor.load_state_dict(state_dict)
+        self.policy_version = version
+
+    # ---- commander link ----------------------------------------------------------------------
+    def apply_answer(
+        self, env_ids: np.ndarray, request_ids: np.ndarray, options: np.ndarray
+    ) -> int:
+        n = self.controller.apply(env_ids, request_ids, options)
+        self.sim.build_obs()
+        return n
+
+    def _potentials(self, options: np.ndarray) -> np.ndarray:
+        tx, ty = self.sim.target_xy(self._opt_target[options])
+        return potential(self.sim.x, self.sim.y, tx, ty, self.spec.d_max)
+
+    # ---- rollout -----------------------------------------------------------------------------
+    def collect(self, num_steps: int | None = None) -> Rollout:
+        t_len = num_steps or self.cfg.num_steps
+        sim, ctrl, spec = self.sim, self.controller, self.spec
+        n, a = sim.num_envs, sim.n_agents
+        h, gamma = self.cfg.hrl, self.cfg.ppo.gamma
+        state = np.empty((t_len + 1, n, spec.state_dim), np.float32)
+        options = np.empty((t_len + 1, n, a), np.int8)
+        actions = np.empty((t_len, n, a), np.int8)
+        logps = np.empty((t_len, n, a), np.float32)
+        rewards = np.empty((t_len, n, a), np.float32)
+        env_rewards = np.empty((t_len, n), np.float32)
+        dones = np.empty((t_len, n), bool)
+        masks = np.empty((t_len, n), bool)
+        finals: dict[str, list] = {"bits": [], "ret": [], "len": [], "over": []}
+        obs_t = torch.from_numpy(sim.obs)  # a view: refreshed in place by every sim step
+        for t in range(t_len):
+            state[t] = sim.state
+            options[t] = sim.options
+            active = ~ctrl.pending if self.hrl else None
+            with torch.inference_mode():
+                logp_all = self.actor(obs_t)
+                act = sample(logp_all, self.gen)
+                logp = logp_all.gather(-1, act.unsqueeze(-1)).squeeze(-1)
+            act_np = act.numpy()
+            actions[t] = act_np
+            logps[t] = logp.numpy()
+            if self.hrl:
+                acting = sim.options.copy()
+                phi_prev = self._potentials(acting)
+            sim.step(act_np, active)
+            done = sim.terminated | sim.truncated
+            env_rewards[t] = sim.rewards
+            dones[t] = done
+            masks[t] = True if active is None else active
+            gained = int(np.bitwise_or.reduce(sim.gained))
+            if gained & ~self.seen_bits:
+                self._note_first(gained, self.env_steps + int(masks[: t + 1].sum()))
+            if len(sim.done_ids):
+                finals["bits"].append(sim.final_bits)
+                finals["ret"].append(sim.final_return)
+                finals["len"].append(sim.final_length)
+                finals["over"].append(sim.final_game_over)
+            if self.hrl:
+                success = ctrl.success(sim.gained, acting)
+                phi_next = self._potentials(acting)
+                shaped = ~self._opt_idle[acting] & ~done[:, None]
+                f = np.where(shaped, gamma * phi_next - phi_prev, 0.0) * h.intrinsic_scale
+                intrinsic = np.where(success, h.success_bonus, f)
+                rewards[t] = sim.rewards[:, None] + h.alpha_intr * intrinsic
+                rewards[t][~active] = 0.0
+                # after an auto-reset phi_next is of the new episode: progress restarts there
+                requests = ctrl.after_step(active, success, sim.done_ids, sim.bits, phi_next)
+                if requests is not None and self.answer is not None:
+                    reply = self.answer(requests)
+                    if reply is not None:
+                        self.apply_answer(*reply)
+            else:
+                rewards[t] = sim.rewards[:, None]
+                if len(sim.done_ids):
+                    sim.options[sim.done_ids] = spec.idle_index
+                    sim.build_obs()
+        state[t_len] = sim.state
+        options[t_len] = sim.options
+        ro = Rollout(
+            state=state, options=options, actions=actions, logp=logps, rewards=rewards,
+            env_rewards=env_rewards, dones=dones, masks=masks,
+            policy_version=self.policy_version, worker=self.worker,
+            episodes={
+                "final_bits": _cat(finals["bits"], np.intp),
+                "final_return": _cat(finals["ret"], np.float32),
+                "final_length": _cat(finals["len"], np.int32),
+                "game_over": _cat(finals["over"], bool),
+            },
+        )  # fmt: skip
+        self.env_steps += ro.real_steps()
+        return ro
+
+    def _note_first(self, gained: int, env_step: int) -> None:
+        self.seen_bits |= gained
+        for s in self.spec.subtasks:
+            if s.name not in self.first_reach and gained >> self.spec.item_index[s.produces] & 1:
+                self.first_reach[s.name] = env_step
+
+    # ---- checkpointing -------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        sim = self.sim
+        return {
+            "sim": {k: getattr(sim, k).copy() for k in CraftSim._STATE},
+            "sim_rng": sim.rng.bit_generator.state,
+            "controller": self.controller.state_dict(),
+            "gen": self.gen.get_state(),
+            "env_steps": self.env_steps,
+            "policy_version": self.policy_version,
+            "seen_bits": self.seen_bits,
+            "first_reach": dict(self.first_reach),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for k, v in state["sim"].items():
+            getattr(self.sim, k)[...] = v
+        self.sim.rng.bit_generator.state = state["sim_rng"]
+        self.controller.load_state_dict(state["controller"])
+        self.gen.set_state(state["gen"])
+        self.env_steps = state["env_steps"]
+        self.policy_version = state["policy_version"]
+        self.seen_bits = state["seen_bits"]
+        self.first_reach = dict(state["first_reach"])
+        self.sim.build_obs()
+
+
+def _cat(parts: list, dtype) -> np.ndarray:
+    return np.concatenate(parts).astype(dtype, copy=False) if parts else np.zeros(0, dtype)
