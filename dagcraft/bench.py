@@ -92,3 +92,64 @@ def _bench_pettingzoo(spec: WorldSpec, obs_mode: str, seed: int, seconds: float)
         steps += len(actions)
     wall = time.perf_counter() - start
     return {"pettingzoo_env_steps_per_s": round(steps / wall)}
+
+
+def bench_train(
+    cfg, *, max_steps: int, eval_episodes: int = 1000, goal_rate: float = 0.9
+) -> dict[str, Any]:
+    """Train in process until ``goal_rate`` of the last ``stats_window`` (1,000) finished
+    episodes got the goal, or ``max_steps``; then freeze the policy and run ``eval_episodes``
+    fresh episodes (one per env) to confirm it."""
+    import dataclasses
+
+    from dagcraft.train import evaluate, train
+
+    cfg = dataclasses.replace(
+        cfg, total_steps=max_steps, stop_at_gold_rate=goal_rate, checkpoint_every=0
+    )
+    start = time.perf_counter()
+    trainer = train(cfg, progress=False)
+    wall = time.perf_counter() - start
+    tr, hist = trainer.tracker, trainer.history
+    goal = trainer.spec.goal_subtasks[0] if trainer.spec.goal_subtasks else None
+    out: dict[str, Any] = {
+        "benchmark": "train",
+        "config": cfg.name,
+        "mode": cfg.mode,
+        "seed": cfg.seed,
+        "max_steps": max_steps,
+        "env_steps": trainer.worker.env_steps,
+        "updates": trainer.learner.updates,
+        "steps_to_first_gold": trainer.worker.first_reach.get(goal) if goal else None,
+        "steps_to_gold90": tr.steps_to_goal90,
+        "wall_s": round(wall, 1),
+        "env_steps_per_s": round(trainer.worker.env_steps / wall),
+        "update_s_fraction": round(sum(h["update_seconds"] for h in hist) / max(wall, 1e-9), 3),
+        "first_reach": {s: trainer.worker.first_reach.get(s) for s in trainer.spec.topo_order},
+        "final_completion": hist[-1]["completion"] if hist else {},
+        "kl_early_stops": trainer.learner.kl_early_stops,
+        "commander_queries": trainer.worker.controller.counters["queries"],
+        "staleness_resets": trainer.worker.controller.counters["stale"],
+    }
+    if trainer.commander is not None:
+        out["commander_states_asked"] = trainer.commander.counters["states"]
+    if eval_episodes:
+        t0 = time.perf_counter()
+        ev = evaluate(trainer, episodes=eval_episodes)
+        out["gold_eval_rate"] = ev["goal_rate"]
+        out["eval_completion"] = ev["completion"]
+        out["eval_s"] = round(time.perf_counter() - t0, 1)
+    out["machine"] = machine()
+    return out
+
+
+def summarize_seeds(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean / min / max of the headline numbers over seeds (None where a run never got there)."""
+    keys = ["steps_to_first_gold", "steps_to_gold90", "gold_eval_rate", "wall_s", "env_steps_per_s"]
+    out: dict[str, Any] = {"seeds": [r["seed"] for r in runs]}
+    for k in keys:
+        vals = [r.get(k) for r in runs]
+        got = [v for v in vals if v is not None]
+        out[k] = {"values": vals, "mean": float(np.mean(got)) if got else None,
+                  "min": min(got) if got else None, "max": max(got) if got else None}  # fmt: skip
+    return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -43,6 +44,20 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("world", help="validate a world spec and print what it derives")
     p.add_argument("file", type=Path, nargs="?", default=None)
 
+    p = sub.add_parser(
+        "train", help="train in one process (sim, commander and learner wired directly)"
+    )
+    p.add_argument(
+        "--config", type=Path, required=True, help="training config YAML (configs/*.yaml)"
+    )
+    p.add_argument(
+        "--resume", action="store_true", help="continue from the run directory's checkpoint"
+    )
+    p.add_argument("--total-steps", type=int, default=None, help="override the env-step budget")
+    p.add_argument("--run-dir", type=Path, default=None, help="override the run directory")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
     bench = sub.add_parser("bench", help="benchmarks (print numbers)")
     bsub = bench.add_subparsers(dest="bench", required=True)
     p = bsub.add_parser("sim", help="simulator throughput with random actions")
@@ -52,6 +67,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--obs-mode", default="hrl", choices=["hrl", "mixing"])
     p.add_argument("--enemy-mode", default=None, choices=["dynamic", "static"])
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p = bsub.add_parser("train", help="train to 90%% gold, then confirm on 1,000 fresh episodes")
+    p.add_argument("--config", type=Path, required=True)
+    p.add_argument("--max-steps", type=int, default=10_000_000)
+    p.add_argument("--seed", type=int, default=None, help="one seed (default: the config's)")
+    p.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1 and summarize")
+    p.add_argument("--eval-episodes", type=int, default=1000)
+    p.add_argument("--run-dir", type=Path, default=None)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
 
@@ -101,6 +124,49 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(json.dumps(describe_world(spec), indent=2))
         return 0
 
+    if args.command == "train":
+        from dagcraft.services.learner.config import load_config
+        from dagcraft.train import train
+
+        cfg = _overrides(load_config(args.config), args)
+        if args.total_steps is not None:
+            cfg.total_steps = args.total_steps
+        trainer = train(cfg, resume=args.resume, progress=not args.no_progress)
+        s = trainer.history[-1] if trainer.history else None
+        log.info("done: %d updates, %d env steps, %.0f s; checkpoint %s", trainer.learner.updates,
+                 trainer.worker.env_steps, trainer.wall_s, trainer.checkpoint_path)  # fmt: skip
+        if s is not None:
+            log.info("final completion: %s", {k: round(v, 3) for k, v in s["completion"].items()})
+        return 0
+
+    if args.command == "bench" and args.bench == "train":
+        from dagcraft.bench import bench_train, summarize_seeds
+        from dagcraft.services.learner.config import load_config
+
+        base = _overrides(load_config(args.config), args)
+        seeds = list(range(args.seeds)) if args.seeds else [base.seed]
+        runs = []
+        for seed in seeds:
+            cfg = dataclasses.replace(
+                base,
+                seed=seed,
+                run_dir=str(Path(base.run_dir or f"runs/bench_{base.name}") / f"seed{seed}"),
+            )
+            runs.append(
+                bench_train(cfg, max_steps=args.max_steps, eval_episodes=args.eval_episodes)
+            )
+            log.info(
+                "seed %d: %s",
+                seed,
+                {
+                    k: runs[-1].get(k)
+                    for k in ("steps_to_gold90", "gold_eval_rate", "wall_s", "env_steps_per_s")
+                },
+            )
+        result = runs[0] if len(runs) == 1 else {"runs": runs, "summary": summarize_seeds(runs)}
+        print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+        return 0
+
     if args.command == "bench" and args.bench == "sim":
         from dagcraft.bench import bench_sim
 
@@ -120,6 +186,14 @@ def _dispatch(args: argparse.Namespace) -> int:
                 print(f"{key:28s} {value}")
         return 0
     raise AssertionError(f"unhandled command {args.command}")
+
+
+def _overrides(cfg, args):
+    if getattr(args, "run_dir", None) is not None:
+        cfg.run_dir = str(args.run_dir)
+    if getattr(args, "seed", None) is not None:
+        cfg.seed = args.seed
+    return cfg
 
 
 def describe_world(spec) -> dict:

@@ -117,9 +117,9 @@ class MAPPOLearner:
         return {
             "update": self.updates,
             "policy_version": self.version,
-            "policy_loss": float(pg_l),
-            "value_loss": float(v_l),
-            "entropy": float(ent),
+            "policy_loss": float(pg_l.detach()),
+            "value_loss": float(v_l.detach()),
+            "entropy": float(ent.detach()),
             "approx_kl_mean": float(np.mean(kls)) if kls else 0.0,
             "approx_kl_max": float(np.max(kls)) if kls else 0.0,
             "clipfrac": float(np.mean(clipfracs)) if clipfracs else 0.0,
