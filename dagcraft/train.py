@@ -252,8 +252,8 @@ def evaluate(trainer: Trainer, episodes: int = 1000, seed: int = 12345) -> dict[
     (successful) episodes are not over-counted; returns the goal rate and per-subtask completion."""
     cfg = dataclasses.replace(trainer.cfg, num_envs=episodes, seed=seed)
     worker = SimWorker(trainer.spec, cfg, actor=trainer.learner.actor, seed=seed)
-    if trainer.commander is not None:
-        worker.answer = _direct_answer(trainer.commander)
+    if trainer.commander is not None:  # a commander of its own: the run's counters stay the run's
+        worker.answer = _direct_answer(Commander(trainer.spec, trainer.commander.backend))
     first = np.full(episodes, -1, np.int64)
     while (first < 0).any():
         ro = worker.collect(num_steps=64)

@@ -673,6 +673,14 @@ def _parse_subtasks(r, top, items, zone_names, n_agents, enemy) -> list[Subtask]
             agents.append(r.integer(a, (*p, "agents", j), lo=0, hi=n_agents - 1))
         if not agents:
             raise r.fail((*p, "agents"), "at least one responsible agent is needed")
+        required = r.integer(
+            s.get("agents_required", 1), (*p, "agents_required"), lo=1, hi=n_agents
+        )
+        if required > len(set(agents)):
+            raise r.fail(
+                (*p, "agents_required"),
+                f"needs {required} agents in the zone but only {len(set(agents))} are responsible (agents: {agents})",
+            )
         out.append(
             Subtask(
                 index=i,

@@ -105,8 +105,10 @@ class OptionController:
         self.age += stepped[:, None]
         np.subtract(self.cooldown, stepped, out=self.cooldown)
         np.maximum(self.cooldown, 0, out=self.cooldown)
-        if self.staleness == "progress" and phi is not None:
-            better = phi > self.best_phi + 1e-3
+        if self.staleness == "progress":
+            if phi is None:
+                raise ValueError("staleness='progress' needs the potentials (phi) every step")
+            better = (phi > self.best_phi + 1e-3) & stepped[:, None]
             np.copyto(self.best_phi, phi, where=better)
             self.since_best += stepped[:, None]
             self.since_best[better] = 0

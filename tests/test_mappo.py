@@ -1,0 +1,224 @@
+"""The MAPPO learner on small collected rollouts: one update, the target-KL guard, paused
+transitions, and the observations the learner rebuilds from the global state."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from dagcraft.rollout import Rollout, obs_from_state
+from dagcraft.services.commander.core import Commander, OracleBackend
+from dagcraft.services.learner.config import HRLConfig, PPOConfig, TrainConfig
+from dagcraft.services.learner.mappo import MAPPOLearner
+from dagcraft.services.sim.core import N_ACTIONS, CraftSim
+from dagcraft.services.sim.worker import SimWorker
+from dagcraft.world import load_world
+
+SPEC = load_world()
+COMMANDER = Commander(SPEC, OracleBackend(SPEC))
+N_ENVS, N_STEPS = 8, 24
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Tiny networks: threads only add overhead (the trainer sets ppo.torch_threads itself)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def small_cfg(**ppo) -> TrainConfig:
+    ppo = {"num_epochs": 2, "torch_threads": 1, **ppo}
+    return TrainConfig(
+        num_envs=N_ENVS,
+        num_steps=N_STEPS,
+        ppo=PPOConfig(**ppo),
+        hrl=HRLConfig(stale_steps=6, cooldown=3),
+    )
+
+
+def oracle_answer(req):
+    ans = COMMANDER.answer(req.env_ids, req.request_ids, req.bits, req.options, req.triggers)
+    return ans.env_ids, ans.request_ids, ans.options
+
+
+def collect(
+    learner: MAPPOLearner, cfg: TrainConfig, seed: int = 0, answered: bool = True
+) -> Rollout:
+    """A rollout acted by the learner's own actor (so the behaviour log-probs are its own);
+    ``answered=False``: no commander, so envs that query stay paused."""
+    worker = SimWorker(SPEC, cfg, actor=learner.actor, seed=seed)
+    if answered:
+        worker.answer = oracle_answer
+    return worker.collect()
+
+
+def copy_rollout(ro: Rollout) -> Rollout:
+    return dataclasses.replace(
+        ro, **{f.name: getattr(ro, f.name).copy() for f in dataclasses.fields(ro) if
+               isinstance(getattr(ro, f.name), np.ndarray)}
+    )  # fmt: skip
+
+
+def weights(learner: MAPPOLearner) -> dict[str, torch.Tensor]:
+    out = {f"actor.{k}": v.clone() for k, v in learner.actor.state_dict().items()}
+    out.update({f"critic.{k}": v.clone() for k, v in learner.critic.state_dict().items()})
+    return out
+
+
+def test_one_update_is_finite_and_bumps_the_policy_version():
+    cfg = small_cfg()
+    learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    before = weights(learner)
+    ro = collect(learner, cfg)
+    assert ro.actions.shape == (N_STEPS, N_ENVS, SPEC.n_agents)
+    stats = learner.update(ro)
+    for key in ("policy_loss", "value_loss", "entropy", "approx_kl_mean", "approx_kl_max"):
+        assert math.isfinite(stats[key]), (key, stats[key])
+    assert 0.0 < stats["entropy"] <= math.log(N_ACTIONS) + 1e-6
+    assert stats["policy_version"] == 1 == learner.version
+    assert stats["update"] == 1
+    assert stats["samples"] == ro.real_steps() == N_STEPS * N_ENVS  # answered at once
+    assert len(stats["td_error_mean"]) == SPEC.n_agents
+    after = weights(learner)
+    assert any(not torch.equal(before[k], after[k]) for k in before)  # it learned something
+    assert all(torch.isfinite(v).all() for v in after.values())
+
+    stats2 = learner.update(collect(learner, cfg, seed=1))
+    assert stats2["policy_version"] == 2 and stats2["update"] == 2
+
+
+def test_target_kl_guard_stops_after_the_first_epoch():
+    cfg = small_cfg(target_kl=1e-9, num_epochs=4, lr=1e-2)
+    learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    stats = learner.update(collect(learner, cfg))
+    assert stats["early_stop"] is True
+    assert stats["epochs_run"] == 1
+    assert stats["kl_early_stops_total"] == 1
+    assert stats["approx_kl_max"] > 1e-9
+    stats = learner.update(collect(learner, cfg, seed=1))
+    assert stats["kl_early_stops_total"] == 2 == learner.kl_early_stops
+
+
+def test_no_target_kl_runs_every_epoch():
+    cfg = small_cfg(target_kl=None, num_epochs=4, lr=1e-2)
+    learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    stats = learner.update(collect(learner, cfg))
+    assert stats["early_stop"] is False
+    assert stats["epochs_run"] == 4
+    assert stats["kl_early_stops_total"] == 0
+    assert stats["approx_kl_max"] > 1e-9  # the guard would have fired
+
+
+def test_paused_transitions_are_excluded():
+    """Two rollouts that differ only in their masked steps train identically."""
+    cfg = small_cfg()
+    rng = np.random.default_rng(0)
+    learner_a = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    learner_b = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    ro = collect(learner_a, cfg)
+    masks = rng.random(ro.masks.shape) > 0.3
+    masks[:, 0] = True
+    ro.masks = masks
+    ro_b = copy_rollout(ro)
+    off = ~masks
+    n_off = int(off.sum())
+    assert n_off > 0
+    # garbage in every field of the paused transitions
+    ro_b.actions[off] = rng.integers(0, N_ACTIONS, (n_off, SPEC.n_agents))
+    ro_b.logp[off] = rng.normal(size=(n_off, SPEC.n_agents)) * 10
+    ro_b.rewards[off] = rng.normal(size=(n_off, SPEC.n_agents)) * 1e3
+    ro_b.state[:-1][off] = rng.normal(size=(n_off, SPEC.state_dim)) * 1e3
+    ro_b.options[:-1][off] = rng.integers(0, len(SPEC.options), (n_off, SPEC.n_agents))
+
+    stats_a = learner_a.update(ro)
+    stats_b = learner_b.update(ro_b)
+    assert stats_a["samples"] == stats_b["samples"] == int(masks.sum()) < masks.size
+    wa, wb = weights(learner_a), weights(learner_b)
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+    for key in ("policy_loss", "value_loss", "entropy", "approx_kl_max", "clipfrac"):
+        assert stats_a[key] == stats_b[key], key
+
+
+def test_envs_paused_while_awaiting_the_commander_are_not_samples():
+    """Without a commander, envs that query stay paused: only their real steps are trained on."""
+    cfg = small_cfg()
+    learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    ro = collect(learner, cfg, answered=False)
+    real = ro.real_steps()
+    assert 0 < real < N_STEPS * N_ENVS  # stale_steps=6 < N_STEPS: every env pauses
+    assert not ro.masks[-1].any()
+    # a paused step earns nothing and ends nothing
+    assert (ro.rewards[~ro.masks] == 0).all() and not ro.dones[~ro.masks].any()
+    stats = learner.update(ro)
+    assert stats["samples"] == real
+    assert math.isfinite(stats["policy_loss"])
+
+
+def test_masking_changes_the_sample_count():
+    cfg = small_cfg()
+    learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    ro = collect(learner, cfg)
+    ro.masks[: N_STEPS // 2, : N_ENVS // 2] = False
+    stats = learner.update(ro)
+    assert stats["samples"] == N_STEPS * N_ENVS - (N_STEPS // 2) * (N_ENVS // 2)
+
+
+def random_steps(sim: CraftSim, steps: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        sim.step(rng.integers(0, N_ACTIONS, (sim.num_envs, sim.n_agents)))
+
+
+def test_obs_from_state_rebuilds_the_hrl_observation_exactly():
+    sim = CraftSim(SPEC, 16, obs_mode="hrl", seed=0)
+    sim.reset(seed=0)
+    rng = np.random.default_rng(5)
+    random_steps(sim, 40, seed=1)
+    # vary everything the observation shows: inventories, options, enemy hp and position
+    sim.bits[:] = rng.integers(0, 1 << len(SPEC.items), sim.num_envs)
+    sim.options[:] = rng.integers(0, len(SPEC.options), sim.options.shape)
+    sim.ehp[:] = rng.integers(1, SPEC.enemy.hp + 1, sim.num_envs)
+    sim.ex[:] = rng.integers(32, 60, sim.num_envs)
+    sim.build_obs()
+    random_steps(sim, 5, seed=2)
+    rebuilt = obs_from_state(SPEC, sim.state, sim.options, "hrl")
+    assert rebuilt.dtype == np.float32
+    assert rebuilt.shape == sim.obs.shape
+    np.testing.assert_array_equal(rebuilt, sim.obs)
+
+
+def test_obs_from_state_rebuilds_the_mixing_observation_exactly():
+    sim = CraftSim(SPEC, 16, obs_mode="mixing", seed=3)
+    sim.reset(seed=3)
+    random_steps(sim, 30, seed=4)
+    rng = np.random.default_rng(6)
+    sim.goals[:] = rng.integers(-1, len(SPEC.targets), sim.goals.shape)
+    assert (sim.goals == -1).any() and (sim.goals >= 0).any()
+    sim.build_obs()
+    rebuilt = obs_from_state(SPEC, sim.state, sim.goals + 1, "mixing")
+    assert rebuilt.shape == sim.obs.shape == (16, SPEC.n_agents, SPEC.obs_dim_mixing)
+    np.testing.assert_array_equal(rebuilt, sim.obs)
+
+
+def test_obs_from_state_over_a_rollouts_leading_axes():
+    cfg = small_cfg()
+    learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    worker = SimWorker(SPEC, cfg, actor=learner.actor, seed=0)
+    ro = worker.collect(num_steps=4)
+    out = obs_from_state(SPEC, ro.state, ro.options, "hrl")
+    assert out.shape == (5, N_ENVS, SPEC.n_agents, SPEC.obs_dim_hrl)
+    np.testing.assert_array_equal(out[-1], worker.sim.obs)  # the bootstrap row is the live obs
+
+
+def test_obs_from_state_rejects_an_unknown_mode():
+    sim = CraftSim(SPEC, 2, seed=0)
+    sim.reset(seed=0)
+    with pytest.raises(ValueError, match="unknown obs mode"):
+        obs_from_state(SPEC, sim.state, sim.options, "pixels")
