@@ -44,9 +44,11 @@ class PPOConfig:
     clip_vloss: bool = False
     """Clip the value loss around the old values (CleanRL option)."""
     actor_hidden: int = 64
-    """Width of the actor's two tanh hidden layers."""
+    """Width of the actor's two hidden layers."""
     critic_hidden: int = 128
-    """Width of the critic's two tanh hidden layers."""
+    """Width of the critic's two hidden layers."""
+    activation: str = "relu"
+    """Hidden activation, 'relu' (the MAPPO reference code's default) or 'tanh' (CleanRL's)."""
     torch_threads: int = 2
     """torch.set_num_threads for the learner."""
 
@@ -123,6 +125,7 @@ class TrainConfig:
             (self.num_steps >= 1, "num_steps", "must be >= 1"),
             (self.ppo.num_minibatches >= 1, "ppo.num_minibatches", "must be >= 1"),
             (self.ppo.num_epochs >= 1, "ppo.num_epochs", "must be >= 1"),
+            (self.ppo.activation in ("relu", "tanh"), "ppo.activation", "must be 'relu' or 'tanh'"),
             (self.hrl.staleness in ("fixed", "progress"), "hrl.staleness", "must be 'fixed' or 'progress'"),
             (self.commander.backend in ("oracle", "fake", "none"), "commander.backend",
              f"unknown backend {self.commander.backend!r}"),

@@ -14,15 +14,25 @@ def layer(n_in: int, n_out: int, gain: float = float(np.sqrt(2))) -> nn.Linear:
     return lin
 
 
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
+
+
+def activation(name: str) -> type[nn.Module]:
+    if name not in ACTIVATIONS:
+        raise ValueError(f"unknown activation {name!r} (choose from {sorted(ACTIVATIONS)})")
+    return ACTIVATIONS[name]
+
+
 class Actor(nn.Module):
     """One policy shared by every agent (parameter sharing), conditioned on the option one-hot
     that the local observation carries: pi(a | o_i, option_i)."""
 
-    def __init__(self, obs_dim: int, n_actions: int, hidden: int = 64):
+    def __init__(self, obs_dim: int, n_actions: int, hidden: int = 64, act: str = "relu"):
         super().__init__()
+        f = activation(act)
         self.net = nn.Sequential(
-            layer(obs_dim, hidden), nn.Tanh(),
-            layer(hidden, hidden), nn.Tanh(),
+            layer(obs_dim, hidden), f(),
+            layer(hidden, hidden), f(),
             layer(hidden, n_actions, gain=0.01),
         )  # fmt: skip
 
@@ -35,11 +45,12 @@ class Critic(nn.Module):
     """V(s, o_joint): the global state plus every agent's option one-hot, one value head per
     agent (each agent's return differs through its intrinsic reward)."""
 
-    def __init__(self, in_dim: int, n_agents: int, hidden: int = 128):
+    def __init__(self, in_dim: int, n_agents: int, hidden: int = 128, act: str = "relu"):
         super().__init__()
+        f = activation(act)
         self.net = nn.Sequential(
-            layer(in_dim, hidden), nn.Tanh(),
-            layer(hidden, hidden), nn.Tanh(),
+            layer(in_dim, hidden), f(),
+            layer(hidden, hidden), f(),
             layer(hidden, n_agents, gain=1.0),
         )  # fmt: skip
 

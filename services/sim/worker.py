@@ -34,7 +34,9 @@ class SimWorker:
         seed = cfg.seed + 1000 * worker if seed is None else seed
         self.sim = CraftSim(spec, n, obs_mode="hrl", enemy_mode=cfg.enemy_mode, seed=seed)
         self.sim.reset(seed)
-        self.actor = actor or Actor(spec.obs_dim_hrl, N_ACTIONS, cfg.ppo.actor_hidden)
+        self.actor = actor or Actor(
+            spec.obs_dim_hrl, N_ACTIONS, cfg.ppo.actor_hidden, cfg.ppo.activation
+        )
         self.policy_version = 0
         self.gen = torch.Generator().manual_seed(seed)
         h = cfg.hrl
