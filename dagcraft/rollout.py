@@ -25,9 +25,11 @@ class Rollout:
     masks: np.ndarray  # (T, N) bool: a real transition (False: env paused, awaiting the commander)
     policy_version: int = 0
     worker: int = 0
-    episodes: dict[str, np.ndarray] = field(
-        default_factory=dict
-    )  # final_bits/return/length/game_over
+    # finished episodes: final_bits, final_return, final_length, game_over (one entry each)
+    episodes: dict[str, np.ndarray] = field(default_factory=dict)
+    # the raw integer state (CraftSim.RAW), (T+1, N, ...): what a rollout ships over the bus
+    raw: dict[str, np.ndarray] = field(default_factory=dict)
+    env_offset: int = 0  # global id of this shard's first env
 
     @property
     def num_steps(self) -> int:
@@ -45,27 +47,21 @@ class Rollout:
 def obs_from_state(
     spec: WorldSpec, state: np.ndarray, options: np.ndarray, mode: str
 ) -> np.ndarray:
-    """Rebuild the agents' local observations from the global state (the layout of
-    ``CraftSim.build_obs``): (..., S) and (..., A) -> (..., A, obs_dim) float32."""
-    a, slots = spec.n_agents, spec.inventory_slots
-    lead = state.shape[:-1]
-    pos = state[..., : 2 * a].reshape(*lead, a, 2)
-    o = 3 * a
-    inv = state[..., o + 3 : o + 3 + slots]
-    if mode == "hrl":
-        n_opt = len(spec.options)
-        out = np.empty((*lead, a, 5 + slots + n_opt), np.float32)
-        out[..., 0:2] = pos
-        out[..., 2:5] = state[..., None, o : o + 3]
-        out[..., 5 : 5 + slots] = inv[..., None, :]
-        out[..., 5 + slots :] = np.eye(n_opt, dtype=np.float32)[options]
-        return out
-    if mode == "mixing":
-        from dagcraft.services.sim.core import goal_codes
+    """Rebuild the agents' local observations from the global state: (..., S) and (..., A)
+    -> (..., A, obs_dim) float32 (the sim's own layout, ``write_obs``)."""
+    from dagcraft.services.sim.core import write_obs
 
-        out = np.empty((*lead, a, 5 + slots), np.float32)
-        out[..., 0:2] = pos
-        out[..., 2:5] = goal_codes(len(spec.targets))[options]
-        out[..., 5:] = inv[..., None, :]
-        return out
-    raise ValueError(f"unknown obs mode {mode!r}")
+    dim = spec.obs_dim_hrl if mode == "hrl" else spec.obs_dim_mixing
+    out = np.empty((*state.shape[:-1], spec.n_agents, dim), np.float32)
+    return write_obs(spec, out, state, options, mode)
+
+
+def state_from_raw(spec: WorldSpec, raw: dict[str, np.ndarray]) -> np.ndarray:
+    """The float global state from the raw integer state arrays (``CraftSim.raw_state``)."""
+    from dagcraft.services.sim.core import write_state
+
+    lead = raw["bits"].shape
+    out = np.empty((*lead, spec.state_dim), np.float32)
+    return write_state(
+        spec, out, *(raw[k] for k in ("x", "y", "hp", "ex", "ey", "ehp", "bits", "t"))
+    )

@@ -23,6 +23,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from dagcraft.yamlpos import ConfigError, Located, load_file, load_text
 
 __all__ = [
@@ -179,6 +181,15 @@ class WorldSpec:
 
     def names(self, bits: int) -> list[str]:
         return [name for i, name in enumerate(self.items) if bits >> i & 1]
+
+    @cached_property
+    def inventory_table(self) -> np.ndarray:
+        """(2**items, inventory_slots) float32: inventory bit set -> the observation's 0/1 slots
+        (items in order, padded with zeros)."""
+        n = len(self.items)
+        table = np.zeros((1 << n, self.inventory_slots), np.float32)
+        table[:, :n] = (np.arange(1 << n)[:, None] >> np.arange(n)) & 1
+        return table
 
     def inventory_dict(self, bits: int) -> dict[str, int]:
         return {name: int(bits >> i & 1) for i, name in enumerate(self.items)}

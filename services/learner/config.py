@@ -49,6 +49,9 @@ class PPOConfig:
     """Width of the critic's two hidden layers."""
     activation: str = "relu"
     """Hidden activation, 'relu' (the MAPPO reference code's default) or 'tanh' (CleanRL's)."""
+    bf16: str = "auto"
+    """bfloat16 matmuls in the PPO minibatches (autocast; fp32 weights, fp32 log-softmax and losses):
+    'on', 'off', or 'auto' = on where the CPU has native bf16 (AVX512-BF16/AMX), ~1.3x faster updates."""
     torch_threads: int = 2
     """torch.set_num_threads for the learner."""
 
@@ -126,6 +129,7 @@ class TrainConfig:
             (self.ppo.num_minibatches >= 1, "ppo.num_minibatches", "must be >= 1"),
             (self.ppo.num_epochs >= 1, "ppo.num_epochs", "must be >= 1"),
             (self.ppo.activation in ("relu", "tanh"), "ppo.activation", "must be 'relu' or 'tanh'"),
+            (self.ppo.bf16 in ("auto", "on", "off"), "ppo.bf16", "must be 'auto', 'on' or 'off'"),
             (self.hrl.staleness in ("fixed", "progress"), "hrl.staleness", "must be 'fixed' or 'progress'"),
             (self.commander.backend in ("oracle", "fake", "none"), "commander.backend",
              f"unknown backend {self.commander.backend!r}"),

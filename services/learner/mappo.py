@@ -23,16 +23,23 @@ from dagcraft.services.sim.core import N_ACTIONS
 from dagcraft.world import WorldSpec
 
 
+def native_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 natively (else autocast would be slower)."""
+    cpu = torch.cpu
+    return bool(getattr(cpu, "_is_avx512_bf16_supported", lambda: False)()) or bool(
+        getattr(cpu, "_is_amx_tile_supported", lambda: False)()
+    )
+
+
 class MAPPOLearner:
     def __init__(self, spec: WorldSpec, ppo: PPOConfig, *, obs_mode: str = "hrl", seed: int = 0):
         self.spec, self.cfg, self.obs_mode = spec, ppo, obs_mode
         torch.manual_seed(seed)
         self.n_opt = len(spec.options)
         obs_dim = spec.obs_dim_hrl if obs_mode == "hrl" else spec.obs_dim_mixing
-        self.actor = Actor(obs_dim, N_ACTIONS, ppo.actor_hidden)
-        self.critic = Critic(
-            spec.state_dim + spec.n_agents * self.n_opt, spec.n_agents, ppo.critic_hidden
-        )
+        self.actor = Actor(obs_dim, N_ACTIONS, ppo.actor_hidden, ppo.activation)
+        critic_in = spec.state_dim + spec.n_agents * self.n_opt
+        self.critic = Critic(critic_in, spec.n_agents, ppo.critic_hidden, ppo.activation)
         self.params = [*self.actor.parameters(), *self.critic.parameters()]
         self.optimizer = torch.optim.Adam(self.params, lr=ppo.lr, eps=1e-5)
         self.gen = torch.Generator().manual_seed(seed + 1)
@@ -40,6 +47,12 @@ class MAPPOLearner:
         self.updates = 0
         self.kl_early_stops = 0
         self._eye = np.eye(self.n_opt, dtype=np.float32)
+        self.bf16 = ppo.bf16 == "on" or (ppo.bf16 == "auto" and native_bf16())
+
+    @staticmethod
+    def _autocast(enabled: bool):
+        """bfloat16 matmuls (fp32 weights and accumulation) on CPUs with native bf16."""
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
 
     def critic_input(self, state: np.ndarray, options: np.ndarray) -> np.ndarray:
         """[s || e_o(agent 0) || e_o(agent 1) ...] (eq. 33)."""
@@ -77,7 +90,9 @@ class MAPPOLearner:
             epoch_kls = []
             for lo in range(0, size - mb_size + 1, mb_size):
                 mb = perm[lo : lo + mb_size]
-                logp_all = self.actor(b_obs[mb])  # (m, A, 5)
+                with self._autocast(self.bf16):
+                    logits = self.actor.net(b_obs[mb])
+                logp_all = torch.log_softmax(logits.float(), dim=-1)  # (m, A, 5)
                 new_logp = logp_all.gather(-1, b_act[mb].unsqueeze(-1)).squeeze(-1)
                 logratio = new_logp - b_logp[mb]
                 ratio = logratio.exp()
@@ -91,7 +106,8 @@ class MAPPOLearner:
                     -mb_adv * ratio, -mb_adv * ratio.clamp(1 - cfg.clip_eps, 1 + cfg.clip_eps)
                 ).mean()
                 ent = -(logp_all.exp() * logp_all).sum(-1).mean()
-                v = self.critic(b_crit[mb])
+                with self._autocast(self.bf16):
+                    v = self.critic(b_crit[mb]).float()
                 if cfg.clip_vloss:
                     v_clip = b_val[mb] + (v - b_val[mb]).clamp(-cfg.clip_eps, cfg.clip_eps)
                     v_l = 0.5 * torch.max((v - b_ret[mb]) ** 2, (v_clip - b_ret[mb]) ** 2).mean()

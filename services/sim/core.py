@@ -28,6 +28,8 @@ Rules (thesis chapter 4 and 6.4; choices where the thesis is silent are in docs/
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from dagcraft.world import ENEMY_TARGET, WorldSpec
@@ -50,6 +52,52 @@ def goal_codes(n_targets: int) -> np.ndarray:
     if n_codes > 8:
         codes = np.stack([np.arange(n_codes) / (n_codes - 1)] * 3, axis=1)
     return codes.astype(np.float32)
+
+
+def write_state(spec: WorldSpec, out, x, y, hp, ex, ey, ehp, bits, t) -> np.ndarray:
+    """The global state (the critic's input, before options) into ``out`` (..., state_dim):
+    [x_i, y_i for each agent | hp_i / agent_hp | enemy x, y, hp / enemy hp | inventory slots |
+    t / episode_length]. Works on any leading shape: (N,) in the sim, (T+1, N) in the learner."""
+    f32 = np.float32
+    a, slots = spec.n_agents, spec.inventory_slots
+    sx = f32(1.0 / (spec.width - 1)) if spec.normalize_positions else f32(1.0)
+    sy = f32(1.0 / (spec.height - 1)) if spec.normalize_positions else f32(1.0)
+    out[..., 0 : 2 * a : 2] = x.astype(f32) * sx
+    out[..., 1 : 2 * a : 2] = y.astype(f32) * sy
+    out[..., 2 * a : 3 * a] = hp.astype(f32) * f32(1.0 / spec.agent_hp)
+    o = 3 * a
+    e_scale = f32(1.0 / spec.enemy.hp) if spec.enemy is not None else f32(0.0)
+    out[..., o] = ex.astype(f32) * sx
+    out[..., o + 1] = ey.astype(f32) * sy
+    out[..., o + 2] = ehp.astype(f32) * e_scale
+    out[..., o + 3 : o + 3 + slots] = spec.inventory_table[bits.astype(np.intp)]
+    out[..., -1] = t.astype(f32) * f32(1.0 / spec.episode_length)
+    return out
+
+
+def write_obs(spec: WorldSpec, out, state, per_agent, mode: str) -> np.ndarray:
+    """Local observations (..., A, obs_dim) from the global state and, per agent, the option
+    index (``mode="hrl"``) or goal + 1 (``"mixing"``, 0 = no goal). The one definition of the
+    observation layout: the sim and the learner both build observations with it."""
+    a, slots = spec.n_agents, spec.inventory_slots
+    o = 3 * a
+    out[..., 0] = state[..., 0 : 2 * a : 2]
+    out[..., 1] = state[..., 1 : 2 * a : 2]
+    if mode == "hrl":
+        out[..., 2:5] = state[..., None, o : o + 3]
+        out[..., 5 : 5 + slots] = state[..., None, o + 3 : o + 3 + slots]
+        out[..., 5 + slots :] = _eye(len(spec.options))[per_agent]
+    elif mode == "mixing":
+        out[..., 2:5] = goal_codes(len(spec.targets))[per_agent]
+        out[..., 5 : 5 + slots] = state[..., None, o + 3 : o + 3 + slots]
+    else:
+        raise ValueError(f"unknown obs mode {mode!r}")
+    return out
+
+
+@functools.cache
+def _eye(n: int) -> np.ndarray:
+    return np.eye(n, dtype=np.float32)
 
 
 class CraftSim:
@@ -167,18 +215,6 @@ class CraftSim:
                 craft[zone_index[s.target] + 1, ok, present] = s.index + 1
         self._craft = craft.reshape(-1)
         self._craft_stride = (n_inv * (a + 1), a + 1)
-
-        # Inventory bits -> the padded inventory slots of the observation.
-        slots = spec.inventory_slots
-        table = np.zeros((n_inv, slots), np.float32)
-        table[:, :n_items] = (inv[:, None] >> np.arange(n_items)) & 1
-        self._inv_vec = table
-        self._onehot = np.eye(len(spec.options), dtype=np.float32)
-        self._goal_code = goal_codes(len(spec.targets))
-
-        sx = 1.0 / (w - 1) if spec.normalize_positions else 1.0
-        sy = 1.0 / (h - 1) if spec.normalize_positions else 1.0
-        self._sx, self._sy = np.float32(sx), np.float32(sy)
 
         cells = [(cx, cy) for cx, cy in spec.spawn.cells() if passable[0, cy * w + cx]]
         self._spawn_x = np.array([c[0] for c in cells], np.intp)
@@ -400,37 +436,35 @@ class CraftSim:
     # Observations
     # ------------------------------------------------------------------------------------------
     def build_obs(self) -> None:
-        """Rebuild ``obs`` and ``state`` from the state arrays (``step`` and ``reset`` do this;
+        """Rebuild ``state`` and ``obs`` from the state arrays (``step`` and ``reset`` do this;
         call it after writing ``options`` or ``goals`` outside a step)."""
-        spec = self.spec
-        obs, sx, sy = self.obs, self._sx, self._sy
-        slots = spec.inventory_slots
-        inv = self._inv_vec[self.bits]  # (N, slots)
-        np.multiply(self.x, sx, out=obs[:, :, 0], casting="unsafe")
-        np.multiply(self.y, sy, out=obs[:, :, 1], casting="unsafe")
-        if self.obs_mode == "hrl":
-            obs[:, :, 2] = (self.ex * sx)[:, None]
-            obs[:, :, 3] = (self.ey * sy)[:, None]
-            obs[:, :, 4] = (self.ehp * self._ehp_scale)[:, None]
-            obs[:, :, 5 : 5 + slots] = inv[:, None, :]
-            obs[:, :, 5 + slots :] = self._onehot[self.options]
-        else:
-            obs[:, :, 2:5] = self._goal_code[self.goals + 1]
-            obs[:, :, 5 : 5 + slots] = inv[:, None, :]
-        st, a = self.state, self.n_agents
-        np.multiply(self.x, sx, out=st[:, 0 : 2 * a : 2], casting="unsafe")
-        np.multiply(self.y, sy, out=st[:, 1 : 2 * a : 2], casting="unsafe")
-        np.multiply(self.hp, np.float32(1.0 / spec.agent_hp), out=st[:, 2 * a : 3 * a])
-        o = 3 * a
-        np.multiply(self.ex, sx, out=st[:, o], casting="unsafe")
-        np.multiply(self.ey, sy, out=st[:, o + 1], casting="unsafe")
-        np.multiply(self.ehp, self._ehp_scale, out=st[:, o + 2], casting="unsafe")
-        st[:, o + 3 : o + 3 + slots] = inv
-        np.multiply(self.t, np.float32(1.0 / spec.episode_length), out=st[:, -1], casting="unsafe")
+        write_state(
+            self.spec,
+            self.state,
+            self.x,
+            self.y,
+            self.hp,
+            self.ex,
+            self.ey,
+            self.ehp,
+            self.bits,
+            self.t,
+        )
+        per_agent = self.options if self.obs_mode == "hrl" else self.goals + 1
+        write_obs(self.spec, self.obs, self.state, per_agent, self.obs_mode)
 
-    @property
-    def _ehp_scale(self) -> np.float32:
-        return np.float32(1.0 / self.spec.enemy.hp) if self._has_enemy else np.float32(0.0)
+    # Raw state: the integer arrays the global state is computed from, in compact dtypes (what a
+    # rollout ships over the bus; ``write_state`` turns them back into the float state).
+    RAW = ("x", "y", "hp", "ex", "ey", "ehp", "bits", "t")
+
+    def raw_state(self) -> dict[str, np.ndarray]:
+        small = max(self.spec.width, self.spec.height) <= 256
+        pos = np.uint8 if small else np.uint16
+        return {
+            "x": self.x.astype(pos), "y": self.y.astype(pos), "hp": self.hp.astype(np.float16),
+            "ex": self.ex.astype(pos), "ey": self.ey.astype(pos), "ehp": self.ehp.astype(np.int16),
+            "bits": self.bits.astype(np.uint16), "t": self.t.astype(np.uint16),
+        }  # fmt: skip
 
     # ------------------------------------------------------------------------------------------
     # Helpers for shaping and inspection

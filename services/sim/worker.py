@@ -78,6 +78,8 @@ class SimWorker:
         n, a = sim.num_envs, sim.n_agents
         h, gamma = self.cfg.hrl, self.cfg.ppo.gamma
         state = np.empty((t_len + 1, n, spec.state_dim), np.float32)
+        raw0 = sim.raw_state()
+        raw = {k: np.empty((t_len + 1, *v.shape), v.dtype) for k, v in raw0.items()}
         options = np.empty((t_len + 1, n, a), np.int8)
         actions = np.empty((t_len, n, a), np.int8)
         logps = np.empty((t_len, n, a), np.float32)
@@ -90,6 +92,8 @@ class SimWorker:
         for t in range(t_len):
             state[t] = sim.state
             options[t] = sim.options
+            for k in CraftSim.RAW:
+                raw[k][t] = getattr(sim, k)
             active = ~ctrl.pending if self.hrl else None
             with torch.inference_mode():
                 logp_all = self.actor(obs_t)
@@ -135,10 +139,12 @@ class SimWorker:
                     sim.build_obs()
         state[t_len] = sim.state
         options[t_len] = sim.options
+        for k in CraftSim.RAW:
+            raw[k][t_len] = getattr(sim, k)
         ro = Rollout(
             state=state, options=options, actions=actions, logp=logps, rewards=rewards,
             env_rewards=env_rewards, dones=dones, masks=masks,
-            policy_version=self.policy_version, worker=self.worker,
+            policy_version=self.policy_version, worker=self.worker, raw=raw,
             episodes={
                 "final_bits": _cat(finals["bits"], np.intp),
                 "final_return": _cat(finals["ret"], np.float32),
