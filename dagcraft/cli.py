@@ -58,6 +58,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+    p = sub.add_parser(
+        "up", help="run the services (router, monitor, commander, learner, sims) as processes"
+    )
+    p.add_argument("--config", type=Path, default=Path("configs/hrl_oracle.yaml"))
+    p.add_argument("--sim-workers", type=int, default=1, help="shard the envs over N sim processes")
+    p.add_argument(
+        "--connect",
+        default=None,
+        help="join an external Zenoh router (tcp/HOST:PORT) instead of starting one",
+    )
+    p.add_argument("--run-id", default=None, help="run id (default: the config's name)")
+    p.add_argument("--run-dir", type=Path, default=None)
+    p.add_argument("--total-steps", type=int, default=None)
+    p.add_argument("--max-policy-lag", type=int, default=1)
+    p.add_argument("--commander-timeout-s", type=float, default=30.0)
+    p.add_argument(
+        "--resume", action="store_true", help="the learner continues from its checkpoint"
+    )
+    p.add_argument(
+        "--restart", choices=["no", "on-failure"], default="no", help="restart crashed services"
+    )
+
+    p = sub.add_parser("mcap", help="inspect or repair recordings")
+    msub = p.add_subparsers(dest="mcap", required=True)
+    q = msub.add_parser("info", help="topics, message counts, time range")
+    q.add_argument("file", type=Path)
+    q = msub.add_parser(
+        "recover", help="salvage a file whose writer was killed into a valid indexed file"
+    )
+    q.add_argument("file", type=Path)
+    q.add_argument("--out", type=Path, default=None, help="default: FILE with .recovered.mcap")
+
     bench = sub.add_parser("bench", help="benchmarks (print numbers)")
     bsub = bench.add_subparsers(dest="bench", required=True)
     p = bsub.add_parser("sim", help="simulator throughput with random actions")
@@ -122,6 +154,30 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "world":
         spec = load_world(args.file)
         print(json.dumps(describe_world(spec), indent=2))
+        return 0
+
+    if args.command == "up":
+        from dagcraft.launch import up
+        from dagcraft.service import ServiceConfig
+        from dagcraft.services.learner.config import load_config
+
+        name = load_config(args.config).name  # validates the config before anything starts
+        cfg = ServiceConfig(
+            config=str(args.config), run_id=args.run_id or name, sim_workers=args.sim_workers,
+            run_dir=str(args.run_dir) if args.run_dir else None, total_steps=args.total_steps,
+            max_policy_lag=args.max_policy_lag, commander_timeout_s=args.commander_timeout_s,
+            resume=args.resume,
+        )  # fmt: skip
+        return up(cfg, connect=args.connect, restart=args.restart)
+
+    if args.command == "mcap":
+        from dagcraft.services.monitor.recorder import info, recover
+
+        if args.mcap == "info":
+            print(json.dumps(info(args.file), indent=2))
+            return 0
+        out = args.out or args.file.with_suffix(".recovered.mcap")
+        print(json.dumps(recover(args.file, out) | {"out": str(out)}))
         return 0
 
     if args.command == "train":

@@ -9,7 +9,6 @@ import json
 import logging
 import os
 import time
-from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -20,59 +19,11 @@ import torch
 from dagcraft.services.commander.core import Commander, make_backend
 from dagcraft.services.learner.config import TrainConfig
 from dagcraft.services.learner.mappo import MAPPOLearner
+from dagcraft.services.learner.progress import EpisodeTracker, finish_stats
 from dagcraft.services.sim.worker import SimWorker
 from dagcraft.world import WorldSpec, load_world
 
 log = logging.getLogger("dagcraft.train")
-
-
-class EpisodeTracker:
-    """Completion rates over the last ``window`` finished episodes (truncated ones included),
-    first-reach env steps of every subtask, and the 90%-goal crossing."""
-
-    def __init__(self, spec: WorldSpec, window: int = 1000):
-        self.spec = spec
-        self.bits: deque[int] = deque(maxlen=window)
-        self.returns: deque[float] = deque(maxlen=window)
-        self.lengths: deque[int] = deque(maxlen=window)
-        self.episodes = 0
-        self.first_reach: dict[str, int] = {}
-        self.goal_bit = spec.bits(spec.goal_subtasks) if spec.goal_subtasks else 0
-        self.steps_to_goal90: int | None = None
-
-    def add(self, episodes: dict[str, np.ndarray], env_steps: int) -> None:
-        self.bits.extend(int(b) for b in episodes["final_bits"])
-        self.returns.extend(float(r) for r in episodes["final_return"])
-        self.lengths.extend(int(n) for n in episodes["final_length"])
-        self.episodes += len(episodes["final_bits"])
-
-    def rates(self) -> dict[str, float]:
-        if not self.bits:
-            return {s.name: 0.0 for s in self.spec.subtasks}
-        arr = np.fromiter(self.bits, np.int64)
-        return {
-            s.name: float(((arr >> self.spec.item_index[s.produces]) & 1).mean())
-            for s in self.spec.subtasks
-        }
-
-    def goal_rate(self) -> float:
-        if not self.bits or not self.goal_bit:
-            return 0.0
-        arr = np.fromiter(self.bits, np.int64)
-        return float(((arr & self.goal_bit) == self.goal_bit).mean())
-
-    def full(self) -> bool:
-        return len(self.bits) == self.bits.maxlen
-
-    def state_dict(self) -> dict:
-        return {
-            k: getattr(self, k)
-            for k in ("bits", "returns", "lengths", "episodes", "first_reach", "steps_to_goal90")
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        for k, v in state.items():
-            setattr(self, k, v)
 
 
 @dataclasses.dataclass
@@ -127,28 +78,13 @@ class Trainer:
         t1 = time.perf_counter()
         stats = self.learner.update(ro)
         self.worker.policy_version = self.learner.version
-        env_steps = self.worker.env_steps
-        self.tracker.add(ro.episodes, env_steps)
         for name, step in self.worker.first_reach.items():
             self.tracker.first_reach.setdefault(name, step)
-        rates = self.tracker.rates()
-        goal = self.tracker.goal_rate()
-        if self.tracker.steps_to_goal90 is None and self.tracker.full() and goal >= 0.9:
-            self.tracker.steps_to_goal90 = env_steps
         dt = time.perf_counter() - t0
         self.wall_s += dt
+        finish_stats(stats, self.tracker, ro, self.worker.env_steps, dt, self.wall_s)
         stats.update(
-            env_steps=env_steps,
-            episodes=self.tracker.episodes,
-            completion=rates,
-            goal_success_rate=goal,
-            mean_episode_return=float(np.mean(self.tracker.returns))
-            if self.tracker.returns
-            else 0.0,
-            env_steps_per_s=ro.real_steps() / dt,
             rollout_seconds=t1 - t0,
-            policy_lag=self.learner.version - 1 - ro.policy_version,
-            wall_s=self.wall_s,
             llm_queries=self.worker.controller.counters["queries"],
             staleness_resets=self.worker.controller.counters["stale"],
         )

@@ -379,12 +379,20 @@ class SegmentedRecorder:
     also holds ``run_id`` and ``segment``.
     """
 
-    def __init__(self, root: str | os.PathLike[str], run_id: str, **recorder_kwargs: Any) -> None:
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        run_id: str,
+        *,
+        directory: str | os.PathLike[str] | None = None,
+        **recorder_kwargs: Any,
+    ) -> None:
+        """``directory`` overrides ``<root>/runs/<run_id>`` (a run directory chosen by the user)."""
         if not _RUN_ID.match(run_id) or run_id in {".", ".."}:
             raise ValueError(f"run id {run_id!r} is not a valid folder name")
         recorder_kwargs.pop("overwrite", None)
         self.run_id = run_id
-        self.directory = Path(root) / "runs" / run_id
+        self.directory = Path(directory) if directory is not None else Path(root) / "runs" / run_id
         self._kwargs = recorder_kwargs
         self._lock = threading.Lock()
         self.segment = -1

@@ -50,6 +50,9 @@ class SimWorker:
         self._opt_target = np.array([o.target for o in spec.options], np.intp)
         self._opt_idle = np.array([o.is_idle for o in spec.options], bool)
         self.answer: Answerer | None = None
+        # called before every step with "are all envs paused?": a service applies the answers
+        # that arrived meanwhile (and blocks briefly when nothing can step)
+        self.poll: Callable[[bool], None] | None = None
         self.env_steps = 0
         self.seen_bits = 0  # every item ever gained, for first-reach step counts
         self.first_reach: dict[str, int] = {}
@@ -90,6 +93,8 @@ class SimWorker:
         finals: dict[str, list] = {"bits": [], "ret": [], "len": [], "over": []}
         obs_t = torch.from_numpy(sim.obs)  # a view: refreshed in place by every sim step
         for t in range(t_len):
+            if self.poll is not None:
+                self.poll(self.hrl and bool(ctrl.pending.all()))
             state[t] = sim.state
             options[t] = sim.options
             for k in CraftSim.RAW:

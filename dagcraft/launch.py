@@ -1,0 +1,271 @@
+"""The one place the services are wired: as OS processes (``dagcraft up``) or as threads of one
+process (``run_in_process``, for tests). Both start an embedded Zenoh router unless told to
+join an external one, then the monitor (so it records everything), the commander, the learner
+and the sim workers, each started once the previous one's first heartbeat says it is ready.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from contextlib import ExitStack
+from dataclasses import dataclass
+
+from dagcraft import topics
+from dagcraft.bus import Bus, Router
+from dagcraft.proto import pb
+from dagcraft.service import ServiceConfig
+
+log = logging.getLogger("dagcraft.launch")
+
+SERVICES = ("monitor", "commander", "learner", "sim")
+
+
+@dataclass
+class Member:
+    """One service of a run: its heartbeat name and its ``python -m`` module."""
+
+    name: str
+    module: str
+    args: list[str]
+
+
+def members(cfg: ServiceConfig) -> list[Member]:
+    common = ["--config", cfg.config, "--connect", cfg.connect, "--run-id", cfg.run_id,
+              "--sim-workers", str(cfg.sim_workers), "--run-dir", str(cfg.directory),
+              "--max-policy-lag", str(cfg.max_policy_lag),
+              "--commander-timeout-s", str(cfg.commander_timeout_s)]  # fmt: skip
+    if cfg.total_steps is not None:
+        common += ["--total-steps", str(cfg.total_steps)]
+    out = [
+        Member("monitor", "dagcraft.services.monitor.service", common),
+        Member("commander", "dagcraft.services.commander.service", common),
+        Member(
+            "learner",
+            "dagcraft.services.learner.service",
+            common + (["--resume"] if cfg.resume else []),
+        ),
+    ]
+    for w in range(cfg.sim_workers):
+        out.append(
+            Member(f"sim-{w}", "dagcraft.services.sim.service", [*common, "--worker", str(w)])
+        )
+    return out
+
+
+class HeartbeatWatch:
+    """Which services have sent a heartbeat (the launcher's readiness signal)."""
+
+    def __init__(self, bus: Bus, run_id: str):
+        self.seen: dict[str, float] = {}
+        self._cond = threading.Condition()
+        self._sub = bus.subscribe(topics.HEARTBEAT.subscription(run_id), self._on)
+
+    def _on(self, key: str, msg: pb.Heartbeat) -> None:
+        with self._cond:
+            self.seen[msg.service] = time.monotonic()
+            self._cond.notify_all()
+
+    def wait(self, name: str, timeout_s: float, alive: Callable[[], bool] = lambda: True) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while name not in self.seen:
+                left = deadline - time.monotonic()
+                if left <= 0 or not alive():
+                    return False
+                self._cond.wait(min(left, 0.2))
+        return True
+
+    def close(self) -> None:
+        self._sub.close()
+
+
+def _with_router(stack: ExitStack, cfg: ServiceConfig, connect: str | None) -> ServiceConfig:
+    if connect:
+        return dataclasses.replace(cfg, connect=connect)
+    router = stack.enter_context(Router())
+    log.info("embedded Zenoh router on %s", router.endpoint)
+    return dataclasses.replace(cfg, connect=router.endpoint)
+
+
+# ---- processes ------------------------------------------------------------------------------------
+def up(cfg: ServiceConfig, *, connect: str | None = None, ready_timeout_s: float = 60.0,
+       restart: str = "no") -> int:  # fmt: skip
+    """Run every service as an OS process until the learner finishes (exit 0), one dies
+    unexpectedly (exit 1, after stopping the rest) or Ctrl-C (exit 130)."""
+    with ExitStack() as stack:
+        cfg = _with_router(stack, cfg, connect)
+        bus = stack.enter_context(Bus.connect(cfg.connect, mode="client", name="launcher"))
+        watch = HeartbeatWatch(bus, cfg.run_id)
+        stack.callback(watch.close)
+        procs: dict[str, subprocess.Popen] = {}
+        stopping = threading.Event()
+
+        def on_signal(*_):
+            stopping.set()
+
+        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        stack.callback(lambda: [signal.signal(s, h) for s, h in old.items()])
+        plan = members(cfg)
+        try:
+            # the monitor first, so the recording holds every message; then the rest at once
+            for batch in (plan[:1], plan[1:]):
+                for m in batch:
+                    procs[m.name] = _spawn(m)
+                for m in batch:
+                    if not watch.wait(
+                        m.name, ready_timeout_s, alive=lambda m=m: procs[m.name].poll() is None
+                    ):
+                        log.error("%s did not come up (exit code %s)", m.name, procs[m.name].poll())
+                        return 1
+                    log.info("%s is up (pid %d)", m.name, procs[m.name].pid)
+            while not stopping.is_set():
+                learner = procs["learner"]
+                if learner.poll() == 0:
+                    log.info("training finished; stopping the other services")
+                    return 0
+                for m in plan:
+                    rc = procs[m.name].poll()
+                    if rc is None:
+                        continue
+                    if rc == 0 and m.name != "learner" and _wait_exit(learner, 5.0) == 0:
+                        log.info("training finished; stopping the other services")
+                        return 0  # it stopped on the learner's STOP
+                    if restart == "on-failure" and rc != 0:
+                        log.warning("%s exited with %s; restarting it", m.name, rc)
+                        procs[m.name] = _spawn(m)
+                        continue
+                    log.error("%s exited unexpectedly (exit code %s); stopping the run", m.name, rc)
+                    return 1
+                time.sleep(0.2)
+            log.info("interrupted; stopping the services")
+            return 130
+        finally:
+            _stop_all(procs)
+
+
+def _wait_exit(proc: subprocess.Popen, timeout_s: float) -> int | None:
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return None
+
+
+def _spawn(m: Member) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", m.module, *m.args],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True,
+    )  # fmt: skip
+    threading.Thread(target=_pump, args=(m.name, proc), daemon=True).start()
+    return proc
+
+
+def _pump(name: str, proc: subprocess.Popen) -> None:
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        sys.stdout.write(f"[{name:>9}] {line}")
+        sys.stdout.flush()
+
+
+def _stop_all(procs: dict[str, subprocess.Popen], grace_s: float = 10.0) -> None:
+    # sims first (they feed the others), the monitor last (it records the goodbyes)
+    order = sorted(
+        procs, key=lambda n: (n == "monitor", n != "learner" and not n.startswith("sim"))
+    )
+    for name in order:
+        p = procs[name]
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for name in order:
+        p = procs[name]
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop in %.0fs; killing it", name, grace_s)
+            p.kill()
+            p.wait()
+
+
+# ---- threads of one process (tests) -------------------------------------------------------------------
+@dataclass
+class InProcessRun:
+    cfg: ServiceConfig
+    stops: dict[str, threading.Event]
+    threads: dict[str, threading.Thread]
+    errors: dict[str, BaseException]
+
+
+def run_in_process(cfg: ServiceConfig, *, timeout_s: float = 120.0, commander_backend=None,
+                   ready_timeout_s: float = 30.0) -> InProcessRun:  # fmt: skip
+    """All services as threads over real Zenoh sessions on loopback, until the learner finishes
+    (or ``timeout_s``); then the others are stopped. ``commander_backend`` swaps the
+    commander's backend (a fake, in tests)."""
+    from dagcraft.services.commander import service as commander_svc
+    from dagcraft.services.learner import service as learner_svc
+    from dagcraft.services.monitor import service as monitor_svc
+    from dagcraft.services.sim import service as sim_svc
+
+    with ExitStack() as stack:
+        cfg = _with_router(stack, cfg, None)
+        bus = stack.enter_context(Bus.connect(cfg.connect, mode="client", name="launcher"))
+        watch = HeartbeatWatch(bus, cfg.run_id)
+        stack.callback(watch.close)
+        run = InProcessRun(cfg, {}, {}, {})
+
+        def target(name: str, fn, c: ServiceConfig):
+            def go():
+                try:
+                    fn(c, run.stops[name])
+                except BaseException as exc:  # reported to the caller, never silent
+                    run.errors[name] = exc
+                    log.exception("%s failed", name)
+
+            return go
+
+        def commander_main(c, stop):
+            from dagcraft.service import ServiceContext
+
+            with ServiceContext("commander", c, stop=stop) as ctx:
+                svc = commander_svc.CommanderService(c, ctx, backend=commander_backend)
+                ctx.ready()
+                svc.run()
+
+        plan = [
+            ("monitor", monitor_svc.main, cfg),
+            ("commander", commander_main, cfg),
+            ("learner", learner_svc.main, cfg),
+        ]
+        plan += [
+            (f"sim-{w}", sim_svc.main, dataclasses.replace(cfg, worker=w))
+            for w in range(cfg.sim_workers)
+        ]
+        try:
+            for name, fn, c in plan:
+                run.stops[name] = threading.Event()
+                th = threading.Thread(target=target(name, fn, c), name=name, daemon=True)
+                run.threads[name] = th
+                th.start()
+                if not watch.wait(name, ready_timeout_s, alive=th.is_alive):
+                    raise RuntimeError(f"{name} did not come up: {run.errors.get(name)!r}")
+            run.threads["learner"].join(timeout_s)
+            if run.threads["learner"].is_alive():
+                raise TimeoutError(f"the learner did not finish within {timeout_s}s")
+        finally:
+            for name in [n for n, _, _ in plan if n.startswith("sim")] + [
+                "learner",
+                "commander",
+                "monitor",
+            ]:
+                if name in run.stops:
+                    run.stops[name].set()
+                    run.threads[name].join(10.0)
+        return run

@@ -1,0 +1,182 @@
+"""What every service process shares: its typed config, the bus connection, a heartbeat, the
+control channel, and a clean stop on SIGINT/SIGTERM or a STOP control message.
+
+A service module (``services/<name>/service.py``) is a thin shell: ``main(config)`` builds the
+component's core, wires it to the bus through a ``ServiceContext`` and loops until stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from dagcraft import topics
+from dagcraft.bus import Bus
+from dagcraft.codec import header
+from dagcraft.proto import pb
+from dagcraft.services.learner.config import TrainConfig, load_config
+
+log = logging.getLogger("dagcraft.service")
+
+
+@dataclass
+class ServiceConfig:
+    """Settings every service takes (the training config file says the rest)."""
+
+    config: str = "configs/hrl_oracle.yaml"
+    """Training config YAML shared by all services of a run."""
+    connect: str = "tcp/127.0.0.1:7447"
+    """Zenoh router endpoint to connect to (client mode)."""
+    run_id: str = "run"
+    """Run id: the second chunk of every key; recordings go to runs/<run_id>/."""
+    worker: int = 0
+    """Sim worker index (sim service only)."""
+    sim_workers: int = 1
+    """How many sim workers share the envs (the learner waits for all shards)."""
+    run_dir: str | None = None
+    """Run directory (checkpoints, recordings); default runs/<run_id>."""
+    resume: bool = False
+    """Learner: continue from the run directory's checkpoint."""
+    heartbeat_s: float = 1.0
+    """Seconds between heartbeats."""
+    max_policy_lag: int = 1
+    """Sim: how many policy versions a rollout may lag behind (0: strictly on-policy)."""
+    commander_timeout_s: float = 30.0
+    """Sim: an env waits at most this long for an assignment, then keeps its options (fallback)."""
+    total_steps: int | None = None
+    """Override the config's env-step budget."""
+
+    def train_config(self) -> TrainConfig:
+        cfg = load_config(self.config)
+        if self.total_steps is not None:
+            cfg.total_steps = self.total_steps
+        return cfg
+
+    @property
+    def directory(self) -> Path:
+        return Path(self.run_dir or Path("runs") / self.run_id)
+
+
+_ARG_TYPES = {"str": str, "int": int, "float": float, "int | None": int, "str | None": str}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """One ``--flag`` per ServiceConfig field."""
+    for f in dataclasses.fields(ServiceConfig):
+        flag = "--" + f.name.replace("_", "-")
+        if str(f.type) == "bool":
+            p.add_argument(flag, action="store_true")
+        else:
+            p.add_argument(flag, type=_ARG_TYPES[str(f.type)], default=f.default)
+
+
+def parse_service_args(description: str, argv: list[str] | None = None) -> ServiceConfig:
+    p = argparse.ArgumentParser(description=description)
+    add_arguments(p)
+    args = p.parse_args(argv)
+    return ServiceConfig(
+        **{f.name: getattr(args, f.name) for f in dataclasses.fields(ServiceConfig)}
+    )
+
+
+class ServiceContext:
+    """Bus + heartbeat + control for one service. ``stop`` is set on STOP, SIGINT or SIGTERM."""
+
+    def __init__(self, name: str, cfg: ServiceConfig, *, stop: threading.Event | None = None,
+                 bus: Bus | None = None):  # fmt: skip
+        self.name, self.cfg = name, cfg
+        self.stop = stop or threading.Event()
+        self.started = time.monotonic()
+        self.bus = bus or Bus.connect(cfg.connect, mode="client", name=name)
+        self._own_bus = bus is None
+        self.state = pb.Heartbeat.STATE_STARTING
+        self.counters: dict[str, int] = {}
+        self.policy_version = 0
+        self.queue_depth = 0
+        self.detail = ""
+        self._hb = threading.Thread(
+            target=self._heartbeat_loop, name=f"{name}-heartbeat", daemon=True
+        )
+        self._control = self.bus.subscribe(topics.CONTROL.key(cfg.run_id), self._on_control)
+
+    def ready(self) -> None:
+        """Start heartbeating: the first heartbeat tells the launcher this service's
+        subscriptions are declared."""
+        if not self._hb.is_alive():
+            self._hb.start()
+
+    def key(self, topic: topics.Topic, **parts) -> str:
+        return topic.key(self.cfg.run_id, **parts)
+
+    def publish(self, topic: topics.Topic, msg, **parts) -> None:
+        msg.header.CopyFrom(header(self.cfg.run_id, self.name))
+        self.bus.publish(self.key(topic, **parts), msg)
+        self.count(f"published_{topic.name}")
+
+    def count(self, what: str, n: int = 1) -> None:
+        self.counters[what] = self.counters.get(what, 0) + n
+
+    def _on_control(self, key: str, msg: pb.Control) -> None:
+        if msg.target and msg.target != self.name and not self.name.startswith(msg.target):
+            return
+        if msg.command == pb.Control.COMMAND_STOP:
+            log.info("%s: STOP received (%s)", self.name, msg.reason or "no reason given")
+            self.stop.set()
+
+    def _heartbeat_loop(self) -> None:
+        while True:
+            self.heartbeat()
+            if self.stop.wait(self.cfg.heartbeat_s):
+                return
+
+    def heartbeat(self) -> None:
+        msg = pb.Heartbeat(
+            service=self.name, pid=os.getpid(), uptime_s=time.monotonic() - self.started,
+            state=self.state, queue_depth=self.queue_depth, policy_version=self.policy_version,
+            counters=self.counters, detail=self.detail,
+        )  # fmt: skip
+        try:
+            self.publish(topics.HEARTBEAT, msg, service=self.name)
+        except Exception as exc:  # the bus is closing: a heartbeat is never worth a crash
+            log.debug("%s: heartbeat not sent: %s", self.name, exc)
+
+    def install_signal_handlers(self) -> None:
+        """SIGINT/SIGTERM stop the service cleanly (main thread of a process only)."""
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.stop.set())
+
+    def close(self) -> None:
+        self.state = pb.Heartbeat.STATE_STOPPING
+        self.heartbeat()
+        self.stop.set()
+        if self._hb.is_alive():
+            self._hb.join(timeout=2.0)
+        self._control.close()
+        if self._own_bus:
+            self.bus.close()
+
+    def __enter__(self) -> ServiceContext:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def send_control(
+    bus: Bus, run_id: str, command: int, *, reason: str = "", target: str = ""
+) -> None:
+    msg = pb.Control(
+        header=header(run_id, "launcher"), command=command, reason=reason, target=target
+    )
+    bus.publish(topics.CONTROL.key(run_id), msg)
+
+
+def setup_logging(name: str) -> None:
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s %(levelname)s {name}: %(message)s")

@@ -1,0 +1,93 @@
+"""The commander service: answers inventory reports with option assignments.
+
+Reports from every sim worker go through a queue to one worker thread (so a slow backend
+never blocks Zenoh's callback threads); identical states in a report are answered once
+(``Commander``); each batch is logged as a CommanderQueryLog message (and so recorded).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+
+from dagcraft import codec, topics
+from dagcraft.proto import pb
+from dagcraft.service import ServiceConfig, ServiceContext, parse_service_args, setup_logging
+from dagcraft.services.commander.core import Commander, make_backend
+from dagcraft.world import load_world
+
+log = logging.getLogger("dagcraft.commander")
+
+
+class CommanderService:
+    def __init__(self, cfg: ServiceConfig, ctx: ServiceContext, backend=None):
+        self.cfg, self.ctx = cfg, ctx
+        tc = cfg.train_config()
+        self.spec = load_world(tc.world)
+        name = tc.commander.backend if tc.commander.backend != "none" else "oracle"
+        self.commander = Commander(self.spec, backend or make_backend(name, self.spec))
+        self.reports: queue.Queue = queue.Queue(maxsize=10_000)
+        ctx.bus.subscribe(topics.INVENTORY.subscription(cfg.run_id), self._on_report)
+
+    def _on_report(self, key: str, msg: pb.InventoryReport) -> None:
+        try:
+            report = codec.report_from_msg(msg, self.spec)
+        except ValueError as exc:
+            self.ctx.count("rejected_reports")
+            log.warning("rejected inventory report on %s: %s", key, exc)
+            return
+        try:
+            self.reports.put_nowait((int(msg.worker), report))
+        except queue.Full:
+            self.ctx.count("dropped_reports")  # the sims fall back on their timeout
+        self.ctx.queue_depth = self.reports.qsize()
+
+    def handle(self, worker: int, r: dict) -> None:
+        t0 = time.perf_counter()
+        ans = self.commander.answer(
+            r["env_ids"], r["request_ids"], r["bits"], r["options"], r["triggers"], r["ages"]
+        )
+        latency = time.perf_counter() - t0
+        msg = codec.assignment_to_msg(ans, self.spec, run_id=self.cfg.run_id, sender=self.ctx.name,
+                                      latency_s=latency, reasoning=self.commander.backend.name)  # fmt: skip
+        self.ctx.publish(topics.ASSIGNMENT, msg, worker=worker)
+        plan = {self.spec.options[int(o)].name for row in ans.options for o in row}
+        log_msg = pb.CommanderQueryLog(
+            request_id=int(r["request_ids"][0]) if len(r["request_ids"]) else 0,
+            kind=pb.CommanderQueryLog.KIND_ASSIGNMENT, backend=self.commander.backend.name,
+            parsed_json=json.dumps(sorted(plan)), latency_s=latency, n_envs_served=len(ans.env_ids),
+        )  # fmt: skip
+        self.ctx.publish(topics.QUERY_LOG, log_msg)
+        self.ctx.count("assignments", len(ans.env_ids))
+        self.ctx.count("states_asked", ans.n_states)
+
+    def run(self) -> None:
+        self.ctx.state = pb.Heartbeat.STATE_RUNNING
+        while not self.ctx.stop.is_set():
+            try:
+                worker, report = self.reports.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                self.handle(worker, report)
+            except Exception:  # a backend bug must not take the commander down
+                self.ctx.count("errors")
+                log.exception("failed to answer a report from worker %d", worker)
+
+
+def main(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
+    with ServiceContext("commander", cfg, stop=stop) as ctx:
+        if stop is None:
+            ctx.install_signal_handlers()
+        svc = CommanderService(cfg, ctx)
+        ctx.ready()
+        svc.run()
+    return 0
+
+
+if __name__ == "__main__":
+    setup_logging("commander")
+    raise SystemExit(main(parse_service_args(__doc__)))

@@ -1,0 +1,105 @@
+"""The monitor service: records every message of the run to MCAP and watches heartbeats.
+
+Every sample on ``dagcraft/<run>/**`` is written as it arrived (payload bytes untouched, the
+Zenoh encoding's schema naming the protobuf type) to ``runs/<run>/segment-NNN.mcap``; a
+restarted monitor opens the next segment. Heartbeats are tracked so a silent service is
+reported. (Prometheus metrics and the dashboard come with the monitor issue.)
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+from dagcraft import topics
+from dagcraft.proto import MESSAGE_TYPES, pb
+from dagcraft.service import ServiceConfig, ServiceContext, parse_service_args, setup_logging
+from dagcraft.services.monitor.recorder import SegmentedRecorder
+
+log = logging.getLogger("dagcraft.monitor")
+
+SILENT_AFTER_S = 5.0
+
+
+class MonitorService:
+    def __init__(self, cfg: ServiceConfig, ctx: ServiceContext):
+        self.cfg, self.ctx = cfg, ctx
+        self.recorder = SegmentedRecorder(
+            ".", cfg.run_id, directory=cfg.directory, flush_interval_s=1.0
+        )
+        self.last_seen: dict[str, float] = {}
+        self.silent: set[str] = set()
+        self.rejected = 0
+        self._lock = threading.Lock()
+        self._sub = ctx.bus.subscribe_raw(topics.everything(cfg.run_id), self._on_sample)
+        log.info("recording %s to %s", topics.everything(cfg.run_id), self.recorder.path)
+
+    def _on_sample(self, key: str, payload: bytes, schema: str, stamp_ns: int) -> None:
+        if schema not in MESSAGE_TYPES:
+            with self._lock:
+                self.rejected += 1
+            self.ctx.count("rejected_unknown_type")
+            return
+        try:
+            self.recorder.write(
+                key, schema, payload, log_time_ns=time.time_ns(), publish_time_ns=stamp_ns
+            )
+        except (ValueError, RuntimeError) as exc:
+            self.ctx.count("rejected_record")
+            log.warning("not recorded (%s): %s", key, exc)
+            return
+        if schema == "dagcraft.v1.Heartbeat":
+            try:
+                hb = pb.Heartbeat.FromString(payload)
+            except Exception:  # garbage on the heartbeat topic: recorded, not trusted
+                return
+            with self._lock:
+                self.last_seen[hb.service] = time.monotonic()
+                if hb.service in self.silent:
+                    self.silent.discard(hb.service)
+                    log.info("%s is back", hb.service)
+
+    def check_heartbeats(self) -> list[str]:
+        now = time.monotonic()
+        with self._lock:
+            gone = [
+                s
+                for s, t in self.last_seen.items()
+                if now - t > SILENT_AFTER_S and s not in self.silent
+            ]
+            self.silent.update(gone)
+        for s in gone:
+            log.warning("no heartbeat from %s for %.0fs", s, SILENT_AFTER_S)
+        self.ctx.detail = ", ".join(sorted(self.silent))
+        self.ctx.state = pb.Heartbeat.STATE_DEGRADED if self.silent else pb.Heartbeat.STATE_RUNNING
+        return gone
+
+    def run(self) -> None:
+        self.ctx.state = pb.Heartbeat.STATE_RUNNING
+        while not self.ctx.stop.wait(0.5):
+            self.check_heartbeats()
+            self.ctx.counters["mcap_bytes"] = self.recorder.recorder.bytes_written
+
+    def close(self) -> None:
+        self._sub.close()
+        self.recorder.close()
+        log.info("recording closed: %s", self.recorder.path)
+
+
+def main(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
+    with ServiceContext("monitor", cfg, stop=stop) as ctx:
+        if stop is None:
+            ctx.install_signal_handlers()
+        svc = MonitorService(cfg, ctx)
+        ctx.ready()
+        try:
+            svc.run()
+        finally:
+            svc.close()
+    return 0
+
+
+if __name__ == "__main__":
+    setup_logging("monitor")
+    raise SystemExit(main(parse_service_args(__doc__)))
