@@ -17,9 +17,10 @@ $(STAMP): pyproject.toml | $(BIN)/python
 
 install: $(STAMP)
 
-## the main job on the embedded default world
+## the main job on the embedded default world: HRL + the oracle commander, every service a
+## process over an embedded Zenoh router, every message recorded to runs/hrl_oracle/*.mcap
 run: install
-	$(BIN)/dagcraft demo
+	$(BIN)/dagcraft up --config configs/hrl_oracle.yaml --total-steps 3000000
 
 ## the test suite: generated code up to date, lint, then pytest (slow checks excluded)
 test: install
@@ -43,6 +44,8 @@ proto: install
 ## benchmarks print numbers; record them in docs/benchmarks.md (taskset: one core)
 bench: install
 	taskset -c 0 $(BIN)/dagcraft bench sim --envs 1024 --seconds 5 --json
+	$(BIN)/dagcraft bench train --config configs/hrl_oracle.yaml --seeds 3 --max-steps 10000000 --json
+	$(BIN)/dagcraft bench train --config configs/hrl_oracle.yaml --mode services --max-steps 2000000 --json
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache .hypothesis

@@ -153,3 +153,55 @@ def summarize_seeds(runs: list[dict[str, Any]]) -> dict[str, Any]:
         out[k] = {"values": vals, "mean": float(np.mean(got)) if got else None,
                   "min": min(got) if got else None, "max": max(got) if got else None}  # fmt: skip
     return out
+
+
+def bench_services(
+    cfg, *, max_steps: int, sim_workers: int = 1, config_path: str
+) -> dict[str, Any]:
+    """In-process vs services (OS processes over Zenoh) on the same config, one after the other
+    in one run: env-steps/s of each measured over the updates after the first two (warm-up)."""
+    import dataclasses
+    import json as _json
+    import tempfile
+    from pathlib import Path
+
+    from dagcraft.launch import up
+    from dagcraft.service import ServiceConfig
+    from dagcraft.train import build_trainer
+
+    cfg = dataclasses.replace(
+        cfg, total_steps=max_steps, checkpoint_every=0, stop_at_gold_rate=None
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg.run_dir = str(Path(tmp) / "inproc")
+        trainer = build_trainer(cfg)
+        stamps = []
+        while trainer.worker.env_steps < max_steps:
+            trainer.step()
+            stamps.append((time.perf_counter(), trainer.worker.env_steps))
+        inproc = _rate(stamps)
+        svc_cfg = ServiceConfig(config=config_path, run_id="bench", run_dir=str(Path(tmp) / "services"),
+                                sim_workers=sim_workers, total_steps=max_steps)  # fmt: skip
+        rc = up(svc_cfg)
+        lines = (Path(tmp) / "services" / "stats.jsonl").read_text().splitlines()
+        stats = [_json.loads(x) for x in lines]
+        services = _rate([(s["time"], s["env_steps"]) for s in stats])
+    return {
+        "benchmark": "train-services",
+        "config": cfg.name,
+        "max_steps": max_steps,
+        "sim_workers": sim_workers,
+        "inprocess_env_steps_per_s": round(inproc),
+        "services_env_steps_per_s": round(services),
+        "ratio": round(services / inproc, 3) if inproc else None,
+        "services_exit_code": rc,
+        "updates": len(stats),
+        "machine": machine(),
+    }
+
+
+def _rate(stamps: list[tuple[float, int]], skip: int = 2) -> float:
+    if len(stamps) <= skip + 1:
+        skip = 0
+    (t0, s0), (t1, s1) = stamps[skip], stamps[-1]
+    return (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0

@@ -90,6 +90,26 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("file", type=Path)
     q.add_argument("--out", type=Path, default=None, help="default: FILE with .recovered.mcap")
 
+    p = sub.add_parser(
+        "replay", help="re-publish a recording onto the bus, or render its frames to a GIF"
+    )
+    p.add_argument("file", type=Path, help="an indexed .mcap file (recover a crashed one first)")
+    p.add_argument(
+        "--speed", type=float, default=1.0, help="time scale (2: twice as fast; 0: no waiting)"
+    )
+    p.add_argument(
+        "--topics", nargs="+", default=None, metavar="K",
+        help="topic names (rollout, frame, ...) or key expressions to replay (default: all)",
+    )  # fmt: skip
+    p.add_argument(
+        "--connect", default=None,
+        help="the Zenoh router (tcp/HOST:PORT) to replay onto (default: an embedded one)",
+    )  # fmt: skip
+    p.add_argument("--run-id", default=None, help="rewrite the run chunk of every key to this id")
+    p.add_argument("--render", type=Path, default=None, metavar="OUT.gif",
+                   help="only render the recorded frames to a GIF (no bus)")  # fmt: skip
+    p.add_argument("--env-id", type=int, default=None, help="--render: which env (default: first)")
+
     bench = sub.add_parser("bench", help="benchmarks (print numbers)")
     bsub = bench.add_subparsers(dest="bench", required=True)
     p = bsub.add_parser("sim", help="simulator throughput with random actions")
@@ -106,6 +126,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="one seed (default: the config's)")
     p.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1 and summarize")
     p.add_argument("--eval-episodes", type=int, default=1000)
+    p.add_argument(
+        "--mode",
+        choices=["inprocess", "services"],
+        default="inprocess",
+        help="services: in-process vs OS processes over Zenoh, side by side",
+    )
+    p.add_argument("--sim-workers", type=int, default=1)
     p.add_argument("--run-dir", type=Path, default=None)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
@@ -180,6 +207,20 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(json.dumps(recover(args.file, out) | {"out": str(out)}))
         return 0
 
+    if args.command == "replay":
+        from dagcraft.services.monitor.replay import render_frames, run_replay
+
+        try:
+            if args.render is not None:
+                print(json.dumps(render_frames(args.file, args.render, env_id=args.env_id)))
+                return 0
+            print(json.dumps(run_replay(args.file, connect=args.connect, speed=args.speed,
+                                        topics=args.topics, run_id=args.run_id)))  # fmt: skip
+        except (ValueError, OSError) as exc:  # OSError: no file; ConnectionError: no router
+            log.error("replay: %s", exc)
+            return 1
+        return 0
+
     if args.command == "train":
         from dagcraft.services.learner.config import load_config
         from dagcraft.train import train
@@ -200,6 +241,13 @@ def _dispatch(args: argparse.Namespace) -> int:
         from dagcraft.services.learner.config import load_config
 
         base = _overrides(load_config(args.config), args)
+        if args.mode == "services":
+            from dagcraft.bench import bench_services
+
+            result = bench_services(base, max_steps=args.max_steps, sim_workers=args.sim_workers,
+                                    config_path=str(args.config))  # fmt: skip
+            print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+            return 0
         seeds = list(range(args.seeds)) if args.seeds else [base.seed]
         runs = []
         for seed in seeds:

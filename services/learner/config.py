@@ -47,8 +47,9 @@ class PPOConfig:
     """Width of the actor's two hidden layers."""
     critic_hidden: int = 128
     """Width of the critic's two hidden layers."""
-    activation: str = "relu"
-    """Hidden activation, 'relu' (the MAPPO reference code's default) or 'tanh' (CleanRL's)."""
+    activation: str = "tanh"
+    """Hidden activation: 'tanh' (CleanRL's; reached 90% Gold sooner here, docs/benchmarks.md) or
+    'relu' (the MAPPO reference code's default)."""
     bf16: str = "auto"
     """bfloat16 matmuls in the PPO minibatches (autocast; fp32 weights, fp32 log-softmax and losses):
     'on', 'off', or 'auto' = on where the CPU has native bf16 (AVX512-BF16/AMX), ~1.3x faster updates."""

@@ -27,7 +27,7 @@ class Actor(nn.Module):
     """One policy shared by every agent (parameter sharing), conditioned on the option one-hot
     that the local observation carries: pi(a | o_i, option_i)."""
 
-    def __init__(self, obs_dim: int, n_actions: int, hidden: int = 64, act: str = "relu"):
+    def __init__(self, obs_dim: int, n_actions: int, hidden: int = 64, act: str = "tanh"):
         super().__init__()
         f = activation(act)
         self.net = nn.Sequential(
@@ -45,7 +45,7 @@ class Critic(nn.Module):
     """V(s, o_joint): the global state plus every agent's option one-hot, one value head per
     agent (each agent's return differs through its intrinsic reward)."""
 
-    def __init__(self, in_dim: int, n_agents: int, hidden: int = 128, act: str = "relu"):
+    def __init__(self, in_dim: int, n_agents: int, hidden: int = 128, act: str = "tanh"):
         super().__init__()
         f = activation(act)
         self.net = nn.Sequential(

@@ -140,6 +140,7 @@ class LearnerService:
                 self.wall_s += dt
                 finish_stats(stats, self.tracker, ro, self.env_steps, dt, self.wall_s)
                 stats["policy_lag"] = lag
+                stats["time"] = time.time()
                 self.publish_policy()
                 ctx.publish(
                     topics.STATS,

@@ -14,6 +14,7 @@ import threading
 import time
 
 import numpy as np
+import torch
 
 from dagcraft import codec, topics
 from dagcraft.proto import pb
@@ -35,6 +36,9 @@ class SimService:
         per, extra = divmod(tc.num_envs, cfg.sim_workers)
         self.num_envs = per + (cfg.worker < extra)
         self.env_offset = cfg.worker * per + min(cfg.worker, extra)
+        # one thread: the actor's forward pass on ~128x2 observations gains nothing from more,
+        # and the learner's threads need the other cores
+        torch.set_num_threads(1)
         self.worker = SimWorker(self.spec, tc, worker=cfg.worker, num_envs=self.num_envs)
         self.worker.answer = self._send_requests
         self.worker.poll = self._poll
@@ -155,17 +159,20 @@ class SimService:
                 self.policy_event.wait(0.1)
             if ctx.stop.is_set():
                 break
+            t0 = time.perf_counter()
             ro = self.worker.collect()
+            t1 = time.perf_counter()
             ro.env_offset = self.env_offset
-            ctx.publish(
-                topics.ROLLOUT,
-                codec.rollout_to_msg(ro, self.cfg.run_id, ctx.name),
-                worker=self.cfg.worker,
-            )
+            msg = codec.rollout_to_msg(ro, self.cfg.run_id, ctx.name)
+            ctx.publish(topics.ROLLOUT, msg, worker=self.cfg.worker)
+            self._publish_frames(ro)
             sent += 1
             ctx.count("rollouts")
             ctx.count("env_steps", ro.real_steps())
-            self._publish_frames(ro)
+            if sent % 10 == 0:
+                log.info("rollout %d: %d of %d env steps real, %.3fs collecting, %.3fs publishing, policy v%d",
+                         sent, ro.real_steps(), ro.masks.size, t1 - t0, time.perf_counter() - t1,
+                         ro.policy_version)  # fmt: skip
 
     def _publish_frames(self, ro) -> None:
         """Env 0 of the shard, every step of the rollout, from the rollout's raw state."""

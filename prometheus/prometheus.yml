@@ -1,0 +1,39 @@
+# Prometheus scrape config for the compose deployment (docker-compose.yml mounts it at
+# /etc/prometheus/prometheus.yml). One job per dagcraft service; the targets are compose
+# service names on the private `dagcraft` network, and each port must match the /metrics port
+# that service serves (the monitor issue adds the endpoints).
+#
+# metrics_path is /metrics/ with the trailing slash: prometheus-client's ASGI app, mounted at
+# /metrics, answers /metrics with a redirect to /metrics/.
+#
+# Validate: promtool check config prometheus/prometheus.yml
+
+global:
+  scrape_interval: 5s
+  evaluation_interval: 5s
+
+scrape_configs:
+  - job_name: monitor
+    metrics_path: /metrics/
+    static_configs:
+      - targets: ["monitor:9100"]
+
+  - job_name: commander
+    metrics_path: /metrics/
+    static_configs:
+      - targets: ["commander:9101"]
+
+  - job_name: learner
+    metrics_path: /metrics/
+    static_configs:
+      - targets: ["learner:9102"]
+
+  # With more sim workers, list each one (sim-1:9103, ...).
+  - job_name: sim
+    metrics_path: /metrics/
+    static_configs:
+      - targets: ["sim:9103"]
+
+  - job_name: prometheus
+    static_configs:
+      - targets: ["localhost:9090"]
