@@ -44,6 +44,8 @@ def members(cfg: ServiceConfig) -> list[Member]:
               "--commander-timeout-s", str(cfg.commander_timeout_s)]  # fmt: skip
     if cfg.total_steps is not None:
         common += ["--total-steps", str(cfg.total_steps)]
+    if cfg.learner_threads is not None:
+        common += ["--learner-threads", str(cfg.learner_threads)]
     out = [
         Member("monitor", "dagcraft.services.monitor.service", common),
         Member("commander", "dagcraft.services.commander.service", common),

@@ -52,6 +52,8 @@ class ServiceConfig:
     """Sim: an env waits at most this long for an assignment, then keeps its options (fallback)."""
     total_steps: int | None = None
     """Override the config's env-step budget."""
+    learner_threads: int | None = None
+    """Learner torch threads; default: the cores left after one per sim worker (at least 1)."""
 
     def train_config(self) -> TrainConfig:
         cfg = load_config(self.config)

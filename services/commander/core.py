@@ -44,6 +44,7 @@ class Backend(Protocol):
 
 class OracleBackend:
     name = "oracle"
+    fast = True  # a table lookup: answered inline, no queue
 
     def __init__(self, spec: WorldSpec):
         self.planner = OraclePlanner(spec)

@@ -30,6 +30,10 @@ class CommanderService:
         name = tc.commander.backend if tc.commander.backend != "none" else "oracle"
         self.commander = Commander(self.spec, backend or make_backend(name, self.spec))
         self.reports: queue.Queue = queue.Queue(maxsize=10_000)
+        # a backend that answers in microseconds (the oracle) answers in the bus callback;
+        # slow ones (LLMs) go through the queue to the worker thread
+        self.inline = getattr(self.commander.backend, "fast", False)
+        self._lock = threading.Lock()
         ctx.bus.subscribe(topics.INVENTORY.subscription(cfg.run_id), self._on_report)
 
     def _on_report(self, key: str, msg: pb.InventoryReport) -> None:
@@ -38,6 +42,10 @@ class CommanderService:
         except ValueError as exc:
             self.ctx.count("rejected_reports")
             log.warning("rejected inventory report on %s: %s", key, exc)
+            return
+        if self.inline:
+            with self._lock:
+                self.handle(int(msg.worker), report)
             return
         try:
             self.reports.put_nowait((int(msg.worker), report))

@@ -36,7 +36,8 @@ class LearnerService:
         self.cfg, self.ctx = cfg, ctx
         self.tc = tc = cfg.train_config()
         self.spec = load_world(tc.world)
-        torch.set_num_threads(tc.ppo.torch_threads)
+        threads = cfg.learner_threads or max(1, (os.cpu_count() or 2) - cfg.sim_workers)
+        torch.set_num_threads(threads)
         self.learner = MAPPOLearner(self.spec, tc.ppo, obs_mode="hrl", seed=tc.seed)
         self.tracker = EpisodeTracker(self.spec, tc.stats_window)
         self.env_steps = 0
