@@ -528,7 +528,8 @@ class Subscription:
 def _undeclare(entity: Any, what: str) -> None:
     try:
         entity.undeclare()
-    except zenoh.ZError as e:  # already undeclared, or the session is gone
+    except (zenoh.ZError, RuntimeError) as e:  # already undeclared, the session is gone, or
+        # zenoh-python's "Already borrowed" while a put on another thread still holds it
         logger.debug("undeclaring %s: %s", what, e)
 
 

@@ -128,7 +128,8 @@ def concat_rollouts(parts: list[Rollout]) -> Rollout:
     parts = sorted(parts, key=lambda r: r.env_offset)
     cat = {k: np.concatenate([getattr(p, k) for p in parts], axis=1)
            for k in ("state", "options", "actions", "logp", "rewards", "env_rewards", "dones", "masks")}  # fmt: skip
-    episodes = {k: np.concatenate([p.episodes[k] for p in parts]) for k in parts[0].episodes}
+    episodes = {k: np.concatenate([p.episodes[k] + (p.env_offset if k == "env_id" else 0) for p in parts])
+                for k in parts[0].episodes}  # fmt: skip
     raw = {k: np.concatenate([p.raw[k] for p in parts], axis=1) for k in parts[0].raw}
     return Rollout(
         **cat,
@@ -276,6 +277,28 @@ def stats_to_msg(s: dict, spec: WorldSpec, *, run_id: str, sender: str) -> pb.Tr
         mean_episode_return=s["mean_episode_return"],
         policy_lag=float(s.get("policy_lag", 0)),
     )
+
+
+def episodes_to_msgs(ro: Rollout, spec: WorldSpec, *, worker: int) -> list[pb.EpisodeSummary]:
+    """One EpisodeSummary per episode that ended during the rollout."""
+    ep, goal = ro.episodes, spec.bits(spec.goal_subtasks)
+    out = []
+    for i in range(len(ep["final_bits"])):
+        bits = int(ep["final_bits"][i])
+        reached = [
+            s
+            for s in spec.topo_order
+            if bits >> spec.item_index[spec.subtask_by_name[s].produces] & 1
+        ]
+        won = goal != 0 and (bits & goal) == goal
+        over = bool(ep["game_over"][i])
+        out.append(pb.EpisodeSummary(
+            worker=worker, env_id=int(ep["env_id"][i]) + ro.env_offset,
+            episode_return=float(ep["final_return"][i]), length=int(ep["final_length"][i]),
+            subtasks_reached=reached, terminated=won or over, truncated=not (won or over),
+            game_over=over, gold=int(won),
+        ))  # fmt: skip
+    return out
 
 
 def sender_name(service: str, worker: int | None = None) -> str:

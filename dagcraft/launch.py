@@ -178,23 +178,22 @@ def _pump(name: str, proc: subprocess.Popen) -> None:
 
 
 def _stop_all(procs: dict[str, subprocess.Popen], grace_s: float = 10.0) -> None:
-    # sims first (they feed the others), the monitor last (it records the goodbyes)
-    order = sorted(
-        procs, key=lambda n: (n == "monitor", n != "learner" and not n.startswith("sim"))
-    )
-    for name in order:
-        p = procs[name]
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + grace_s
-    for name in order:
-        p = procs[name]
-        try:
-            p.wait(timeout=max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            log.warning("%s did not stop in %.0fs; killing it", name, grace_s)
-            p.kill()
-            p.wait()
+    """SIGTERM every service, the monitor last (so it records everyone's goodbyes), then SIGKILL
+    whatever has not stopped within ``grace_s``."""
+    others = [n for n in procs if n != "monitor"]
+    for group in (others, ["monitor"] if "monitor" in procs else []):
+        for name in group:
+            if procs[name].poll() is None:
+                procs[name].send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for name in group:
+            p = procs[name]
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop in %.0fs; killing it", name, grace_s)
+                p.kill()
+                p.wait()
 
 
 # ---- threads of one process (tests) -------------------------------------------------------------------

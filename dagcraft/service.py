@@ -92,8 +92,10 @@ class ServiceContext:
     """Bus + heartbeat + control for one service. ``stop`` is set on STOP, SIGINT or SIGTERM."""
 
     def __init__(self, name: str, cfg: ServiceConfig, *, stop: threading.Event | None = None,
-                 bus: Bus | None = None):  # fmt: skip
+                 bus: Bus | None = None, obeys_broadcast_stop: bool = True):  # fmt: skip
         self.name, self.cfg = name, cfg
+        # the monitor ignores a run-wide STOP: it is stopped last, to record everyone's goodbyes
+        self.obeys_broadcast_stop = obeys_broadcast_stop
         self.stop = stop or threading.Event()
         self.started = time.monotonic()
         self.bus = bus or Bus.connect(cfg.connect, mode="client", name=name)
@@ -128,6 +130,8 @@ class ServiceContext:
     def _on_control(self, key: str, msg: pb.Control) -> None:
         if msg.target and msg.target != self.name and not self.name.startswith(msg.target):
             return
+        if not msg.target and not self.obeys_broadcast_stop:
+            return
         if msg.command == pb.Control.COMMAND_STOP:
             log.info("%s: STOP received (%s)", self.name, msg.reason or "no reason given")
             self.stop.set()
@@ -142,12 +146,20 @@ class ServiceContext:
         msg = pb.Heartbeat(
             service=self.name, pid=os.getpid(), uptime_s=time.monotonic() - self.started,
             state=self.state, queue_depth=self.queue_depth, policy_version=self.policy_version,
-            counters=self.counters, detail=self.detail,
+            counters=self._all_counters(), detail=self.detail,
         )  # fmt: skip
         try:
             self.publish(topics.HEARTBEAT, msg, service=self.name)
         except Exception as exc:  # the bus is closing: a heartbeat is never worth a crash
             log.debug("%s: heartbeat not sent: %s", self.name, exc)
+
+    def _all_counters(self) -> dict[str, int]:
+        """The service's own counters plus the bus's rejections by reason."""
+        out = dict(self.counters)
+        for reason, n in self.bus.rejected.items():
+            out[f"bus_rejected_{reason}"] = n
+        out["bus_callback_errors"] = self.bus.callback_errors
+        return out
 
     def install_signal_handlers(self) -> None:
         """SIGINT/SIGTERM stop the service cleanly (main thread of a process only)."""

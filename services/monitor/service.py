@@ -31,15 +31,23 @@ class MonitorService:
         self.last_seen: dict[str, float] = {}
         self.silent: set[str] = set()
         self.rejected = 0
+        self._last_sample = time.monotonic()
         self._lock = threading.Lock()
         self._sub = ctx.bus.subscribe_raw(topics.everything(cfg.run_id), self._on_sample)
         log.info("recording %s to %s", topics.everything(cfg.run_id), self.recorder.path)
 
     def _on_sample(self, key: str, payload: bytes, schema: str, stamp_ns: int) -> None:
+        self._last_sample = time.monotonic()
         if schema not in MESSAGE_TYPES:
             with self._lock:
                 self.rejected += 1
             self.ctx.count("rejected_unknown_type")
+            return
+        topic = topics.topic_of(key)
+        if (
+            topic is not None and topic.message != schema
+        ):  # a mistyped sample must not claim the key
+            self.ctx.count("rejected_wrong_type")
             return
         try:
             self.recorder.write(
@@ -81,14 +89,19 @@ class MonitorService:
             self.check_heartbeats()
             self.ctx.counters["mcap_bytes"] = self.recorder.recorder.bytes_written
 
-    def close(self) -> None:
+    def close(self, quiet_s: float = 0.5, max_wait_s: float = 5.0) -> None:
+        """Drain first: wait until the bus has been quiet for ``quiet_s`` (messages still in
+        flight from services that just stopped), at most ``max_wait_s``; then close the file."""
+        deadline = time.monotonic() + max_wait_s
+        while time.monotonic() < deadline and time.monotonic() - self._last_sample < quiet_s:
+            time.sleep(0.05)
         self._sub.close()
         self.recorder.close()
         log.info("recording closed: %s", self.recorder.path)
 
 
 def main(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
-    with ServiceContext("monitor", cfg, stop=stop) as ctx:
+    with ServiceContext("monitor", cfg, stop=stop, obeys_broadcast_stop=False) as ctx:
         if stop is None:
             ctx.install_signal_handlers()
         svc = MonitorService(cfg, ctx)

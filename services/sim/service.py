@@ -166,6 +166,8 @@ class SimService:
             msg = codec.rollout_to_msg(ro, self.cfg.run_id, ctx.name)
             ctx.publish(topics.ROLLOUT, msg, worker=self.cfg.worker)
             self._publish_frames(ro)
+            for ep in codec.episodes_to_msgs(ro, self.spec, worker=self.cfg.worker):
+                ctx.publish(topics.EPISODE, ep, worker=self.cfg.worker)
             sent += 1
             ctx.count("rollouts")
             ctx.count("env_steps", ro.real_steps())

@@ -90,7 +90,7 @@ class SimWorker:
         env_rewards = np.empty((t_len, n), np.float32)
         dones = np.empty((t_len, n), bool)
         masks = np.empty((t_len, n), bool)
-        finals: dict[str, list] = {"bits": [], "ret": [], "len": [], "over": []}
+        finals: dict[str, list] = {"bits": [], "ret": [], "len": [], "over": [], "env": []}
         obs_t = torch.from_numpy(sim.obs)  # a view: refreshed in place by every sim step
         for t in range(t_len):
             if self.poll is not None:
@@ -123,6 +123,7 @@ class SimWorker:
                 finals["ret"].append(sim.final_return)
                 finals["len"].append(sim.final_length)
                 finals["over"].append(sim.final_game_over)
+                finals["env"].append(sim.done_ids)
             if self.hrl:
                 success = ctrl.success(sim.gained, acting)
                 phi_next = self._potentials(acting)
@@ -155,6 +156,7 @@ class SimWorker:
                 "final_return": _cat(finals["ret"], np.float32),
                 "final_length": _cat(finals["len"], np.int32),
                 "game_over": _cat(finals["over"], bool),
+                "env_id": _cat(finals["env"], np.int64),
             },
         )  # fmt: skip
         self.env_steps += ro.real_steps()
