@@ -233,12 +233,12 @@ def run_in_process(cfg: ServiceConfig, *, timeout_s: float = 120.0, commander_ba
             return go
 
         def commander_main(c, stop):
-            from dagcraft.service import ServiceContext
+            from dagcraft.service import run_service
 
-            with ServiceContext("commander", c, stop=stop) as ctx:
-                svc = commander_svc.CommanderService(c, ctx, backend=commander_backend)
-                ctx.ready()
-                svc.run()
+            def factory(c, ctx):
+                return commander_svc.CommanderService(c, ctx, backend=commander_backend)
+
+            run_service("commander", c, factory, stop)
 
         plan = [
             ("monitor", monitor_svc.main, cfg),

@@ -183,6 +183,31 @@ class ServiceContext:
         self.close()
 
 
+def run_service(name: str, cfg: ServiceConfig, factory, stop: threading.Event | None = None,
+                **ctx_kwargs) -> int:  # fmt: skip
+    """The body of every service's ``main``: open the context, build the service with
+    ``factory(cfg, ctx)``, announce readiness (first heartbeat), run, close. A process (no
+    ``stop`` given) also stops on SIGINT/SIGTERM."""
+    with ServiceContext(name, cfg, stop=stop, **ctx_kwargs) as ctx:
+        if stop is None:
+            ctx.install_signal_handlers()
+        svc = factory(cfg, ctx)
+        ctx.ready()
+        try:
+            svc.run()
+        finally:
+            close = getattr(svc, "close", None)
+            if close is not None:
+                close()
+    return 0
+
+
+def service_entry(name: str, main, doc: str | None) -> None:
+    """``python -m dagcraft.services.<name>.service``: logging, arguments, exit code."""
+    setup_logging(name)
+    raise SystemExit(main(parse_service_args(doc)))
+
+
 def send_control(
     bus: Bus, run_id: str, command: int, *, reason: str = "", target: str = ""
 ) -> None:

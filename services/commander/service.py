@@ -15,7 +15,7 @@ import time
 
 from dagcraft import codec, topics
 from dagcraft.proto import pb
-from dagcraft.service import ServiceConfig, ServiceContext, parse_service_args, setup_logging
+from dagcraft.service import ServiceConfig, ServiceContext, run_service, service_entry
 from dagcraft.services.commander.core import Commander, make_backend
 from dagcraft.world import load_world
 
@@ -87,15 +87,8 @@ class CommanderService:
 
 
 def main(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
-    with ServiceContext("commander", cfg, stop=stop) as ctx:
-        if stop is None:
-            ctx.install_signal_handlers()
-        svc = CommanderService(cfg, ctx)
-        ctx.ready()
-        svc.run()
-    return 0
+    return run_service("commander", cfg, CommanderService, stop)
 
 
 if __name__ == "__main__":
-    setup_logging("commander")
-    raise SystemExit(main(parse_service_args(__doc__)))
+    service_entry("commander", main, __doc__)

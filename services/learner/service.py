@@ -21,7 +21,7 @@ import torch
 
 from dagcraft import codec, topics
 from dagcraft.proto import pb
-from dagcraft.service import ServiceConfig, ServiceContext, parse_service_args, setup_logging
+from dagcraft.service import ServiceConfig, ServiceContext, run_service, service_entry
 from dagcraft.services.learner.mappo import MAPPOLearner
 from dagcraft.services.learner.progress import EpisodeTracker, finish_stats
 from dagcraft.world import load_world
@@ -172,15 +172,8 @@ class LearnerService:
 
 def main(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
     cfg.directory.mkdir(parents=True, exist_ok=True)
-    with ServiceContext("learner", cfg, stop=stop) as ctx:
-        if stop is None:
-            ctx.install_signal_handlers()
-        svc = LearnerService(cfg, ctx)
-        ctx.ready()
-        svc.run()
-    return 0
+    return run_service("learner", cfg, LearnerService, stop)
 
 
 if __name__ == "__main__":
-    setup_logging("learner")
-    raise SystemExit(main(parse_service_args(__doc__)))
+    service_entry("learner", main, __doc__)

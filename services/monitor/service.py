@@ -14,7 +14,7 @@ import time
 
 from dagcraft import topics
 from dagcraft.proto import MESSAGE_TYPES, pb
-from dagcraft.service import ServiceConfig, ServiceContext, parse_service_args, setup_logging
+from dagcraft.service import ServiceConfig, ServiceContext, run_service, service_entry
 from dagcraft.services.monitor.recorder import SegmentedRecorder
 
 log = logging.getLogger("dagcraft.monitor")
@@ -101,18 +101,8 @@ class MonitorService:
 
 
 def main(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
-    with ServiceContext("monitor", cfg, stop=stop, obeys_broadcast_stop=False) as ctx:
-        if stop is None:
-            ctx.install_signal_handlers()
-        svc = MonitorService(cfg, ctx)
-        ctx.ready()
-        try:
-            svc.run()
-        finally:
-            svc.close()
-    return 0
+    return run_service("monitor", cfg, MonitorService, stop, obeys_broadcast_stop=False)
 
 
 if __name__ == "__main__":
-    setup_logging("monitor")
-    raise SystemExit(main(parse_service_args(__doc__)))
+    service_entry("monitor", main, __doc__)

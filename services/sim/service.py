@@ -18,7 +18,7 @@ import torch
 
 from dagcraft import codec, topics
 from dagcraft.proto import pb
-from dagcraft.service import ServiceConfig, ServiceContext, parse_service_args, setup_logging
+from dagcraft.service import ServiceConfig, ServiceContext, run_service, service_entry
 from dagcraft.services.sim.options import Requests
 from dagcraft.services.sim.worker import SimWorker
 from dagcraft.world import load_world
@@ -196,15 +196,8 @@ class SimService:
 
 
 def main(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
-    with ServiceContext(f"sim-{cfg.worker}", cfg, stop=stop) as ctx:
-        if stop is None:
-            ctx.install_signal_handlers()
-        svc = SimService(cfg, ctx)
-        ctx.ready()
-        svc.run()
-    return 0
+    return run_service(f"sim-{cfg.worker}", cfg, SimService, stop)
 
 
 if __name__ == "__main__":
-    setup_logging("sim")
-    raise SystemExit(main(parse_service_args(__doc__)))
+    service_entry("sim", main, __doc__)
