@@ -188,7 +188,12 @@ def _dispatch(args: argparse.Namespace) -> int:
         from dagcraft.service import ServiceConfig
         from dagcraft.services.learner.config import load_config
 
-        name = load_config(args.config).name  # validates the config before anything starts
+        train_cfg = load_config(args.config)  # validates the config before anything starts
+        if train_cfg.mode == "mixing":
+            log.error("%s: the Mixing Board runs in process for now: dagcraft train --config %s",
+                      args.config, args.config)  # fmt: skip
+            return 2
+        name = train_cfg.name
         cfg = ServiceConfig(
             config=str(args.config), run_id=args.run_id or name, sim_workers=args.sim_workers,
             run_dir=str(args.run_dir) if args.run_dir else None, total_steps=args.total_steps,

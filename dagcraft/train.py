@@ -96,7 +96,8 @@ def build_trainer(cfg: TrainConfig, spec: WorldSpec | None = None) -> Trainer:
     cfg.validate()
     spec = spec or load_world(cfg.world)
     torch.set_num_threads(cfg.ppo.torch_threads)
-    learner = MAPPOLearner(spec, cfg.ppo, obs_mode="hrl", seed=cfg.seed)
+    obs_mode = "mixing" if cfg.mode == "mixing" else "hrl"
+    learner = MAPPOLearner(spec, cfg.ppo, obs_mode=obs_mode, seed=cfg.seed)
     worker = SimWorker(spec, cfg, actor=learner.actor)  # in process: acts with the learner's actor
     commander = None
     if cfg.mode == "hrl" and cfg.commander.backend != "none":

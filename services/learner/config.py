@@ -90,7 +90,8 @@ class TrainConfig:
     name: str = "run"
     """Run name (also the default run directory under runs/)."""
     mode: str = "hrl"
-    """'hrl' (Meta-Controller, chapter 6) or 'sparse' (plain MAPPO on the env reward, 7.1 baseline)."""
+    """'hrl' (Meta-Controller, chapter 6), 'mixing' (Mixing Board, chapter 5) or 'sparse' (plain
+    MAPPO on the env reward, the 7.1 baseline)."""
     world: str | None = None
     """World spec file; null: the embedded worlds/thesis.yaml."""
     enemy_mode: str | None = None
@@ -124,7 +125,7 @@ class TrainConfig:
 
     def validate(self) -> None:
         checks = [
-            (self.mode in ("hrl", "sparse"), "mode", f"must be 'hrl' or 'sparse', got {self.mode!r}"),
+            (self.mode in ("hrl", "mixing", "sparse"), "mode", f"must be 'hrl', 'mixing' or 'sparse', got {self.mode!r}"),
             (self.num_envs >= 1, "num_envs", "must be >= 1"),
             (self.num_steps >= 1, "num_steps", "must be >= 1"),
             (self.ppo.num_minibatches >= 1, "ppo.num_minibatches", "must be >= 1"),

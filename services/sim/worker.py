@@ -18,6 +18,7 @@ from dagcraft.services.learner.config import TrainConfig
 from dagcraft.services.learner.networks import Actor, sample
 from dagcraft.services.sim.core import N_ACTIONS, CraftSim
 from dagcraft.services.sim.options import OptionController, Requests
+from dagcraft.services.sim.planner import GoalPlanner
 from dagcraft.services.sim.shaping import potential
 from dagcraft.world import WorldSpec
 
@@ -30,13 +31,16 @@ class SimWorker:
                  seed: int | None = None, actor: Actor | None = None):  # fmt: skip
         self.spec, self.cfg, self.worker = spec, cfg, worker
         self.hrl = cfg.mode == "hrl"
+        self.mixing = cfg.mode == "mixing"  # Mixing Board: planner goals + PBRS (chapter 5)
         n = num_envs or cfg.num_envs
         seed = cfg.seed + 1000 * worker if seed is None else seed
-        self.sim = CraftSim(spec, n, obs_mode="hrl", enemy_mode=cfg.enemy_mode, seed=seed)
+        obs_mode = "mixing" if self.mixing else "hrl"
+        self.sim = CraftSim(spec, n, obs_mode=obs_mode, enemy_mode=cfg.enemy_mode, seed=seed)
         self.sim.reset(seed)
-        self.actor = actor or Actor(
-            spec.obs_dim_hrl, N_ACTIONS, cfg.ppo.actor_hidden, cfg.ppo.activation
-        )
+        obs_dim = spec.obs_dim_mixing if self.mixing else spec.obs_dim_hrl
+        self.actor = actor or Actor(obs_dim, N_ACTIONS, cfg.ppo.actor_hidden, cfg.ppo.activation)
+        self.planner = GoalPlanner(spec) if self.mixing else None
+        self.shaping_lambda = 1.0  # lambda_t of eq. 25, set by the Mixing Board each update
         self.policy_version = 0
         self.gen = torch.Generator().manual_seed(seed)
         h = cfg.hrl
@@ -44,9 +48,11 @@ class SimWorker:
             spec, self.sim.options, stale_steps=h.stale_steps, cooldown=h.cooldown,
             staleness=h.staleness, progress_window=h.progress_window,
         )  # fmt: skip
-        if not self.hrl:  # sparse baseline: no commander, every agent's option stays IDLE
+        if not self.hrl:  # sparse / mixing: no options; every agent's option slot stays IDLE
             self.sim.options[:] = spec.idle_index
             self.sim.build_obs()
+        if self.mixing:
+            self.set_weights(np.full(len(spec.targets), 1.0))
         self._opt_target = np.array([o.target for o in spec.options], np.intp)
         self._opt_idle = np.array([o.is_idle for o in spec.options], bool)
         self.answer: Answerer | None = None
@@ -61,6 +67,18 @@ class SimWorker:
     def load_policy(self, state_dict: dict, version: int) -> None:
         self.actor.load_state_dict(state_dict)
         self.policy_version = version
+
+    # ---- Mixing Board link -------------------------------------------------------------------
+    def set_weights(self, weights: np.ndarray) -> None:
+        """New post-EMA weight vector (one per target): the planner's goals follow it."""
+        assert self.planner is not None, "set_weights is for mode 'mixing'"
+        self.planner.set_weights(weights)
+        self.sim.goals[:] = self.planner.goals(self.sim.bits)
+        self.sim.build_obs()
+
+    def _goal_potentials(self, goals: np.ndarray) -> np.ndarray:
+        tx, ty = self.sim.target_xy(goals)
+        return potential(self.sim.x, self.sim.y, tx, ty, self.spec.d_max)
 
     # ---- commander link ----------------------------------------------------------------------
     def apply_answer(
@@ -96,7 +114,7 @@ class SimWorker:
             if self.poll is not None:
                 self.poll(self.hrl and bool(ctrl.pending.all()))
             state[t] = sim.state
-            options[t] = sim.options
+            options[t] = sim.goals + 1 if self.mixing else sim.options
             for k in CraftSim.RAW:
                 raw[k][t] = getattr(sim, k)
             active = ~ctrl.pending if self.hrl else None
@@ -110,6 +128,9 @@ class SimWorker:
             if self.hrl:
                 acting = sim.options.copy()
                 phi_prev = self._potentials(acting)
+            elif self.mixing:
+                goals = sim.goals.copy()
+                phi_prev = self._goal_potentials(goals)
             sim.step(act_np, active)
             done = sim.terminated | sim.truncated
             env_rewards[t] = sim.rewards
@@ -138,13 +159,24 @@ class SimWorker:
                     reply = self.answer(requests)
                     if reply is not None:
                         self.apply_answer(*reply)
+            elif self.mixing:
+                # eq. 24-25: r = r_env + lambda_t * 0.05 * (gamma Phi' - Phi) toward each agent's goal
+                phi_next = self._goal_potentials(goals)
+                shaped = (goals >= 0) & ~done[:, None]
+                f = np.where(shaped, gamma * phi_next - phi_prev, 0.0) * self.cfg.mixing.pbrs_scale
+                rewards[t] = sim.rewards[:, None] + self.shaping_lambda * f
+                if sim.gained.any() or len(sim.done_ids):  # the inventory moved: new goals
+                    if len(sim.done_ids):
+                        sim.options[sim.done_ids] = spec.idle_index
+                    sim.goals[:] = self.planner.goals(sim.bits)
+                    sim.build_obs()
             else:
                 rewards[t] = sim.rewards[:, None]
                 if len(sim.done_ids):
                     sim.options[sim.done_ids] = spec.idle_index
                     sim.build_obs()
         state[t_len] = sim.state
-        options[t_len] = sim.options
+        options[t_len] = sim.goals + 1 if self.mixing else sim.options
         for k in CraftSim.RAW:
             raw[k][t_len] = getattr(sim, k)
         ro = Rollout(

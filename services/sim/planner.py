@@ -1,0 +1,64 @@
+"""The Mixing Board's DAG-conditional planner (thesis 5.2), compiled to a lookup table.
+
+For the shared inventory and the current weight vector ``w`` (one weight per target), agent
+i's goal is ``argmax_{j in F_i(x)} R_base_j * w_j`` (eq. 17), where ``F_i(x)`` are the targets
+with a feasible subtask agent i is responsible for. Cooperative override: when the better
+scoring agent's goal is a cooperative target (one of its subtasks names several responsible
+agents: the workbench, the bridge, the enemy) and that target is feasible for the partner, the
+partner is pulled to it too. The weights change only at update boundaries, so the whole
+mapping inventory -> goals is recomputed then (2**items entries) and a step is one gather.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dagcraft.world import WorldSpec
+
+
+class GoalPlanner:
+    def __init__(self, spec: WorldSpec):
+        self.spec = spec
+        n_inv, a, t = 1 << len(spec.items), spec.n_agents, len(spec.targets)
+        # feasible[bits, agent, target]: a subtask of the target is available to the agent
+        feasible = np.zeros((n_inv, a, t), bool)
+        for bits in range(n_inv):
+            for sub in spec.available(bits):
+                ti = spec.target_index[sub.target]
+                for agent in sub.agents:
+                    feasible[bits, agent, ti] = True
+        self.feasible = feasible
+        self.base = np.array([tg.base_reward for tg in spec.targets], np.float64)
+        self.cooperative = np.array(
+            [
+                any(len(spec.subtask_by_name[s].agents) > 1 for s in tg.subtasks)
+                for tg in spec.targets
+            ]
+        )
+        self.table = np.full((n_inv, a), -1, np.intp)
+
+    def set_weights(self, weights: np.ndarray) -> np.ndarray:
+        """Recompute the goal of every agent for every inventory; returns the table."""
+        w = np.asarray(weights, np.float64)
+        if w.shape != self.base.shape:
+            raise ValueError(f"expected {self.base.shape[0]} weights, got {w.shape}")
+        score = np.where(self.feasible, self.base * w, -np.inf)  # (inv, A, T)
+        best = score.argmax(axis=2)
+        best_score = np.take_along_axis(score, best[..., None], axis=2)[..., 0]
+        goals = np.where(np.isfinite(best_score), best, -1)
+        if self.spec.n_agents == 2:
+            lead = np.where(best_score[:, 0] >= best_score[:, 1], 0, 1)  # the better-scoring agent
+            rows = np.arange(len(goals))
+            g = goals[rows, lead]
+            partner = 1 - lead
+            pull = (
+                (g >= 0)
+                & self.cooperative[np.maximum(g, 0)]
+                & self.feasible[rows, partner, np.maximum(g, 0)]
+            )
+            goals[rows[pull], partner[pull]] = g[pull]
+        self.table = goals
+        return goals
+
+    def goals(self, bits: np.ndarray) -> np.ndarray:
+        return self.table[bits]
