@@ -39,6 +39,7 @@ class Trainer:
     run_dir: Path
     history: list[dict] = dataclasses.field(default_factory=list)
     wall_s: float = 0.0
+    board: Any = None  # the Mixing Board (mode "mixing"): weights and lambda_t after each update
 
     @property
     def checkpoint_path(self) -> Path:
@@ -71,6 +72,21 @@ class Trainer:
             self.commander.counters.update(state["commander"])
         self.wall_s = state["wall_s"]
 
+    def _mixing_update(self, stats: dict, ro) -> dict:
+        """After a PPO update: the Mixing Board sees the stats; its weights and lambda_t reach the
+        planner and the shaping at this update boundary (thesis 5.7)."""
+        real = ro.masks
+        out = self.board.on_update(
+            update=stats["update"],
+            completion=stats["completion"],
+            td_mean=[float(x) for x in stats["td_error_mean"]],
+            td_var=float(np.mean(stats["td_error_var"])),
+            mean_env_reward=float(ro.env_rewards[real].mean()) if real.any() else 0.0,
+        )
+        self.worker.set_weights(np.asarray(self.board.weights))
+        self.worker.shaping_lambda = float(out["lambda"])
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in out.items()}
+
     def step(self) -> dict[str, Any]:
         """One update: collect a rollout, train on it, gather the statistics."""
         t0 = time.perf_counter()
@@ -83,6 +99,8 @@ class Trainer:
         dt = time.perf_counter() - t0
         self.wall_s += dt
         finish_stats(stats, self.tracker, ro, self.worker.env_steps, dt, self.wall_s)
+        if self.board is not None:
+            stats["mixing"] = self._mixing_update(stats, ro)
         stats.update(
             rollout_seconds=t1 - t0,
             llm_queries=self.worker.controller.counters["queries"],
@@ -103,10 +121,15 @@ def build_trainer(cfg: TrainConfig, spec: WorldSpec | None = None) -> Trainer:
     if cfg.mode == "hrl" and cfg.commander.backend != "none":
         commander = Commander(spec, make_backend(cfg.commander.backend, spec))
         worker.answer = _direct_answer(commander)
+    board = None
+    if cfg.mode == "mixing":
+        from dagcraft.services.commander.mixing import MixingBoard
+
+        board = MixingBoard(spec, cfg.mixing, scripted=cfg.commander.backend == "scripted")
+        worker.set_weights(np.asarray(board.weights))
     run_dir = Path(cfg.run_dir or Path("runs") / cfg.name)
-    return Trainer(
-        cfg, spec, learner, worker, commander, EpisodeTracker(spec, cfg.stats_window), run_dir
-    )
+    tracker = EpisodeTracker(spec, cfg.stats_window)
+    return Trainer(cfg, spec, learner, worker, commander, tracker, run_dir, board=board)
 
 
 def _direct_answer(commander: Commander):

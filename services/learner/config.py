@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dagcraft.services.commander.mixing import MixingConfig
 from dagcraft.yamlpos import ConfigError, Located, load_file, load_text
 
 
@@ -80,7 +81,8 @@ class HRLConfig:
 @dataclass
 class CommanderConfig:
     backend: str = "oracle"
-    """'oracle' (the DAG planner), 'fake' (scripted, tests) or 'none' (sparse baseline)."""
+    """'oracle' (the DAG planner), 'fake' (scripted, tests), 'scripted' (the Mixing Board's fixed
+    priority hierarchy) or 'none' (sparse baseline)."""
     timeout_s: float = 30.0
     """Per-query timeout; on expiry the fallback answers."""
 
@@ -116,6 +118,7 @@ class TrainConfig:
     """Stop once this fraction of the last stats_window episodes got the goal (benchmarks)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     hrl: HRLConfig = field(default_factory=HRLConfig)
+    mixing: MixingConfig = field(default_factory=MixingConfig)
     commander: CommanderConfig = field(default_factory=CommanderConfig)
 
     @property
@@ -133,7 +136,7 @@ class TrainConfig:
             (self.ppo.activation in ("relu", "tanh"), "ppo.activation", "must be 'relu' or 'tanh'"),
             (self.ppo.bf16 in ("auto", "on", "off"), "ppo.bf16", "must be 'auto', 'on' or 'off'"),
             (self.hrl.staleness in ("fixed", "progress"), "hrl.staleness", "must be 'fixed' or 'progress'"),
-            (self.commander.backend in ("oracle", "fake", "none"), "commander.backend",
+            (self.commander.backend in ("oracle", "fake", "none", "scripted"), "commander.backend",
              f"unknown backend {self.commander.backend!r}"),
             (self.enemy_mode in (None, "dynamic", "static"), "enemy_mode", "must be dynamic or static"),
         ]  # fmt: skip

@@ -1,0 +1,88 @@
+"""The Mixing Board wired into in-process training: planner goals, PBRS, weights at update
+boundaries."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dagcraft.services.learner.config import load_config
+from dagcraft.services.sim.planner import GoalPlanner
+from dagcraft.train import build_trainer
+from dagcraft.world import load_world
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+SPEC = load_world()
+
+
+def names(goals) -> list[str | None]:
+    return [SPEC.targets[g].name if g >= 0 else None for g in goals]
+
+
+def test_planner_follows_the_weights_and_the_dag():
+    p = GoalPlanner(SPEC)
+    w = np.zeros(len(SPEC.targets))
+    w[SPEC.target_index["wood"]] = w[SPEC.target_index["stone"]] = 3.0
+    w[SPEC.target_index["workbench"]] = 2.0
+    w[SPEC.target_index["iron"]] = 1.0
+    p.set_weights(w)
+    assert names(p.goals(np.array([0]))[0]) == ["wood", "stone"]  # each agent's own subtask
+    # wood and stone had: both are pulled to the cooperative workbench
+    assert names(p.goals(np.array([SPEC.bits(["wood", "stone"])]))[0]) == ["workbench", "workbench"]
+    # never an infeasible goal: no iron before the pickaxe, whatever its weight
+    w[SPEC.target_index["iron"]] = 100.0
+    p.set_weights(w)
+    assert "iron" not in names(p.goals(np.array([SPEC.bits(["wood", "stone"])]))[0])
+    had = SPEC.bits(["wood", "stone", "pickaxe"])
+    assert names(p.goals(np.array([had]))[0])[1] == "iron"  # agent 1 mines
+
+
+def test_planner_goals_are_feasible_for_every_inventory():
+    p = GoalPlanner(SPEC)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        table = p.set_weights(rng.uniform(0, 3, len(SPEC.targets)))
+        for bits in range(len(table)):
+            for agent, g in enumerate(table[bits]):
+                if g < 0:
+                    continue
+                subs = [SPEC.subtask_by_name[s] for s in SPEC.targets[g].subtasks]
+                avail = {s.name for s in SPEC.available(bits)}
+                assert any(s.name in avail for s in subs), (bits, agent, g)
+
+
+@pytest.fixture
+def mixing_trainer(tmp_path):
+    cfg = load_config(CONFIGS / "mixing_scripted.yaml")
+    cfg.num_envs, cfg.num_steps, cfg.run_dir = 16, 32, str(tmp_path)
+    cfg.ppo.num_epochs = 2
+    return build_trainer(cfg)
+
+
+def test_mixing_run_uses_goal_observations_and_shaping(mixing_trainer):
+    tr = mixing_trainer
+    assert tr.worker.sim.obs.shape[-1] == SPEC.obs_dim_mixing == 15
+    ro = tr.worker.collect()
+    goals = ro.options.astype(int) - 1  # the rollout carries goal + 1 per agent
+    assert (goals >= -1).all() and (goals < len(SPEC.targets)).all()
+    assert (goals >= 0).any()
+    # shaping: the per-agent reward differs from the shared env reward where an agent moved
+    shaped = ro.rewards - ro.env_rewards[..., None]
+    assert np.abs(shaped).max() > 0
+    assert np.abs(shaped).max() <= tr.cfg.mixing.pbrs_scale * 2.0  # |gamma Phi' - Phi| <= ~1.85
+
+
+def test_mixing_weights_reach_the_planner_at_the_update_boundary(mixing_trainer):
+    tr = mixing_trainer
+    s = tr.step()
+    assert "mixing" in s
+    assert sum(s["mixing"]["weights"]) == pytest.approx(tr.board.K)
+    new = np.zeros(len(SPEC.targets))
+    new[SPEC.target_index["stone"]] = 7.0
+    tr.board.weights = new  # as an applied intervention would leave them
+    tr.worker.set_weights(new)
+    assert names(tr.worker.planner.goals(np.array([0]))[0])[1] == "stone"
+    lam = tr.worker.shaping_lambda
+    assert 0.01 <= lam <= 1.0
