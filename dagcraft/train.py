@@ -76,6 +76,11 @@ class Trainer:
         """After a PPO update: the Mixing Board sees the stats; its weights and lambda_t reach the
         planner and the shaping at this update boundary (thesis 5.7)."""
         real = ro.masks
+        shift = self.cfg.shift
+        if shift.at_update is not None and stats["update"] == shift.at_update:
+            for target, display in shift.aliases.items():
+                self.board.set_alias(target, display)
+            log.info("semantic shift at update %d: %s", stats["update"], shift.aliases)
         out = self.board.on_update(
             update=stats["update"],
             completion=stats["completion"],

@@ -86,3 +86,17 @@ def test_mixing_weights_reach_the_planner_at_the_update_boundary(mixing_trainer)
     assert names(tr.worker.planner.goals(np.array([0]))[0])[1] == "stone"
     lam = tr.worker.shaping_lambda
     assert 0.01 <= lam <= 1.0
+
+
+def test_semantic_shift_renames_the_target_in_the_prompt_space_at_its_update(tmp_path):
+    cfg = load_config(CONFIGS / "mixing_shift_furnace.yaml")
+    cfg.num_envs, cfg.num_steps, cfg.run_dir = 8, 16, str(tmp_path)
+    cfg.ppo.num_epochs = 1
+    cfg.shift.at_update = 2
+    tr = build_trainer(cfg)
+    tr.step()
+    assert tr.board.aliases.get("workbench") in (None, "Workbench")
+    tr.step()
+    assert tr.board.aliases["workbench"] == "Furnace"
+    report = tr.board.report("test", {s.name: 0.0 for s in SPEC.subtasks}, [0.0, 0.0], [0.0, 0.0])
+    assert "w_furnace" in report and "w_workbench" not in report

@@ -79,6 +79,15 @@ class HRLConfig:
 
 
 @dataclass
+class ShiftConfig:
+    at_update: int | None = None
+    """Semantic shift (thesis 7.4.3): at this update rename targets in the commander's prompt
+    space only; null: no shift."""
+    aliases: dict = field(default_factory=dict)
+    """target name -> new display name, e.g. {workbench: Furnace} or {workbench: Zylorg}."""
+
+
+@dataclass
 class CommanderConfig:
     backend: str = "oracle"
     """'oracle' (the DAG planner), 'fake' (scripted, tests), 'scripted' (the Mixing Board's fixed
@@ -119,6 +128,7 @@ class TrainConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     hrl: HRLConfig = field(default_factory=HRLConfig)
     mixing: MixingConfig = field(default_factory=MixingConfig)
+    shift: ShiftConfig = field(default_factory=ShiftConfig)
     commander: CommanderConfig = field(default_factory=CommanderConfig)
 
     @property
