@@ -219,6 +219,8 @@ def evaluate(trainer: Trainer, episodes: int = 1000, seed: int = 12345) -> dict[
     worker = SimWorker(trainer.spec, cfg, actor=trainer.learner.actor, seed=seed)
     if trainer.commander is not None:  # a commander of its own: the run's counters stay the run's
         worker.answer = _direct_answer(Commander(trainer.spec, trainer.commander.backend))
+    if trainer.board is not None:  # the Mixing Board's current weights pick the goals
+        worker.set_weights(np.asarray(trainer.board.weights))
     first = np.full(episodes, -1, np.int64)
     while (first < 0).any():
         ro = worker.collect(num_steps=64)

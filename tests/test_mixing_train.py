@@ -100,3 +100,26 @@ def test_semantic_shift_renames_the_target_in_the_prompt_space_at_its_update(tmp
     assert tr.board.aliases["workbench"] == "Furnace"
     report = tr.board.report("test", {s.name: 0.0 for s in SPEC.subtasks}, [0.0, 0.0], [0.0, 0.0])
     assert "w_furnace" in report and "w_workbench" not in report
+
+
+def test_evaluation_uses_the_boards_current_weights(mixing_trainer):
+    from dagcraft.train import evaluate
+
+    tr = mixing_trainer
+    tr.step()
+    w = np.zeros(len(SPEC.targets))
+    w[SPEC.target_index["stone"]] = 7.0
+    tr.board.weights = w
+    seen = []
+    original = type(tr.worker).set_weights
+
+    def spy(self, weights):
+        seen.append(np.asarray(weights).copy())
+        original(self, weights)
+
+    type(tr.worker).set_weights = spy
+    try:
+        evaluate(tr, episodes=4)
+    finally:
+        type(tr.worker).set_weights = original
+    assert any(np.array_equal(s, w) for s in seen)
