@@ -189,10 +189,6 @@ def _dispatch(args: argparse.Namespace) -> int:
         from dagcraft.services.learner.config import load_config
 
         train_cfg = load_config(args.config)  # validates the config before anything starts
-        if train_cfg.mode == "mixing":
-            log.error("%s: the Mixing Board runs in process for now: dagcraft train --config %s",
-                      args.config, args.config)  # fmt: skip
-            return 2
         name = train_cfg.name
         cfg = ServiceConfig(
             config=str(args.config), run_id=args.run_id or name, sim_workers=args.sim_workers,

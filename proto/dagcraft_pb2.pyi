@@ -177,7 +177,7 @@ class OptionAssignment(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., request_ids: _Optional[_Iterable[int]] = ..., env_ids: _Optional[_Iterable[int]] = ..., n_agents: _Optional[int] = ..., options: _Optional[_Iterable[int]] = ..., sources: _Optional[_Iterable[_Union[Source, str]]] = ..., reasoning: _Optional[str] = ..., latency_s: _Optional[float] = ...) -> None: ...
 
 class WeightVector(_message.Message):
-    __slots__ = ("header", "intervention_id", "update", "subtasks", "raw_logits", "softmax_weights", "ema_weights", "reasoning", "trigger", "rolled_back", "budget_k")
+    __slots__ = ("header", "intervention_id", "update", "subtasks", "raw_logits", "softmax_weights", "ema_weights", "reasoning", "trigger", "rolled_back", "budget_k", "shaping_lambda")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     INTERVENTION_ID_FIELD_NUMBER: _ClassVar[int]
     UPDATE_FIELD_NUMBER: _ClassVar[int]
@@ -189,6 +189,7 @@ class WeightVector(_message.Message):
     TRIGGER_FIELD_NUMBER: _ClassVar[int]
     ROLLED_BACK_FIELD_NUMBER: _ClassVar[int]
     BUDGET_K_FIELD_NUMBER: _ClassVar[int]
+    SHAPING_LAMBDA_FIELD_NUMBER: _ClassVar[int]
     header: Header
     intervention_id: int
     update: int
@@ -200,7 +201,8 @@ class WeightVector(_message.Message):
     trigger: str
     rolled_back: bool
     budget_k: int
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., intervention_id: _Optional[int] = ..., update: _Optional[int] = ..., subtasks: _Optional[_Iterable[str]] = ..., raw_logits: _Optional[_Iterable[float]] = ..., softmax_weights: _Optional[_Iterable[float]] = ..., ema_weights: _Optional[_Iterable[float]] = ..., reasoning: _Optional[str] = ..., trigger: _Optional[str] = ..., rolled_back: _Optional[bool] = ..., budget_k: _Optional[int] = ...) -> None: ...
+    shaping_lambda: float
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., intervention_id: _Optional[int] = ..., update: _Optional[int] = ..., subtasks: _Optional[_Iterable[str]] = ..., raw_logits: _Optional[_Iterable[float]] = ..., softmax_weights: _Optional[_Iterable[float]] = ..., ema_weights: _Optional[_Iterable[float]] = ..., reasoning: _Optional[str] = ..., trigger: _Optional[str] = ..., rolled_back: _Optional[bool] = ..., budget_k: _Optional[int] = ..., shaping_lambda: _Optional[float] = ...) -> None: ...
 
 class TrainingStats(_message.Message):
     __slots__ = ("header", "update", "env_steps", "policy_version", "subtasks", "completion_rates", "goal_success_rate", "td_error_mean", "td_error_var", "approx_kl_max", "approx_kl_mean", "early_stop", "kl_early_stops_total", "policy_loss", "value_loss", "entropy", "explained_variance", "clipfrac", "env_steps_per_s", "update_seconds", "wall_s", "episodes", "mean_episode_return", "policy_lag")

@@ -123,3 +123,32 @@ def test_evaluation_uses_the_boards_current_weights(mixing_trainer):
     finally:
         type(tr.worker).set_weights = original
     assert any(np.array_equal(s, w) for s in seen)
+
+
+def test_mixing_board_over_the_bus_publishes_weights_every_update(tmp_path):
+    """All services in one process over real Zenoh on loopback, mode mixing: the commander
+    runs the Mixing Board on the learner's stats and publishes a weight vector per update."""
+    from dagcraft.launch import run_in_process
+    from dagcraft.service import ServiceConfig
+    from dagcraft.services.monitor.recorder import decode, read_messages
+
+    cfg_file = tmp_path / "mix.yaml"
+    cfg_file.write_text(
+        "name: mixsvc\nmode: mixing\nenemy_mode: static\nnum_envs: 16\nnum_steps: 32\n"
+        "commander: {backend: scripted}\nppo: {num_epochs: 1}\n"
+    )
+    updates = 6
+    svc = ServiceConfig(config=str(cfg_file), run_id="mixsvc", run_dir=str(tmp_path / "run"),
+                        total_steps=16 * 32 * updates)  # fmt: skip
+    run = run_in_process(svc, timeout_s=90)
+    assert run.errors == {}
+    seg = next((tmp_path / "run").glob("segment-*.mcap"))
+    vectors = [decode(r) for r in read_messages(seg, ["dagcraft/mixsvc/commander/weights"])]
+    stats = [decode(r) for r in read_messages(seg, ["dagcraft/mixsvc/learner/stats"])]
+    assert len(stats) == updates
+    assert len(vectors) == updates  # one per update, answering each stats message
+    assert [v.update for v in vectors] == [s.update + 1 for s in stats]
+    for v in vectors:
+        assert list(v.subtasks) == [t.name for t in SPEC.targets]
+        assert sum(v.ema_weights) == pytest.approx(v.budget_k, rel=1e-5)
+        assert 0.01 <= v.shaping_lambda <= 1.0

@@ -13,6 +13,8 @@ import queue
 import threading
 import time
 
+import numpy as np
+
 from dagcraft import codec, topics
 from dagcraft.proto import pb
 from dagcraft.service import ServiceConfig, ServiceContext, run_service, service_entry
@@ -27,14 +29,60 @@ class CommanderService:
         self.cfg, self.ctx = cfg, ctx
         tc = cfg.train_config()
         self.spec = load_world(tc.world)
-        name = tc.commander.backend if tc.commander.backend != "none" else "oracle"
+        # the option backend (HRL); a Mixing Board run answers no option requests
+        name = tc.commander.backend if tc.commander.backend in ("oracle", "fake") else "oracle"
         self.commander = Commander(self.spec, backend or make_backend(name, self.spec))
         self.reports: queue.Queue = queue.Queue(maxsize=10_000)
         # a backend that answers in microseconds (the oracle) answers in the bus callback;
         # slow ones (LLMs) go through the queue to the worker thread
         self.inline = getattr(self.commander.backend, "fast", False)
         self._lock = threading.Lock()
+        self.tc = tc
+        self.board = None
+        if tc.mode == "mixing":  # the Mixing Board: weights from training stats (chapter 5)
+            from dagcraft.services.commander.mixing import MixingBoard
+
+            self.board = MixingBoard(
+                self.spec, tc.mixing, scripted=tc.commander.backend == "scripted"
+            )
+            ctx.bus.subscribe(ctx.key(topics.STATS), self._on_stats)
         ctx.bus.subscribe(topics.INVENTORY.subscription(cfg.run_id), self._on_report)
+
+    def _on_stats(self, key: str, msg: pb.TrainingStats) -> None:
+        """One PPO update: the board may intervene; the weights and lambda_t in force are
+        published every update, so a sim that (re)joins gets them within one update."""
+        completion = dict(zip(msg.subtasks, msg.completion_rates, strict=False))
+        if set(completion) != {s.name for s in self.spec.subtasks}:
+            self.ctx.count("rejected_stats")
+            log.warning(
+                "rejected training stats: subtasks %s are not the world's", sorted(completion)
+            )
+            return
+        shift = self.tc.shift
+        if shift.at_update is not None and msg.update == shift.at_update:
+            for target, display in shift.aliases.items():
+                self.board.set_alias(target, display)
+            log.info("semantic shift at update %d: %s", msg.update, shift.aliases)
+        td_var = float(np.mean(msg.td_error_var)) if msg.td_error_var else 0.0
+        out = self.board.on_update(update=int(msg.update), completion=completion,
+                                   td_mean=list(msg.td_error_mean) or [0.0], td_var=td_var,
+                                   mean_env_reward=float(msg.mean_episode_return))  # fmt: skip
+        vec = out.get("weight_vector") or {}
+        weights = [float(w) for w in self.board.weights]
+        msg_out = pb.WeightVector(
+            intervention_id=int(vec.get("intervention_id", 0)), update=int(msg.update) + 1,
+            subtasks=[t.name for t in self.spec.targets], raw_logits=vec.get("raw_logits", []),
+            softmax_weights=vec.get("softmax_weights", []), ema_weights=weights,
+            reasoning=vec.get("reasoning", ""), trigger=vec.get("trigger", ""),
+            rolled_back=bool(vec.get("rolled_back", False)), budget_k=round(self.board.K),
+            shaping_lambda=float(out["lambda"]),
+        )  # fmt: skip
+        self.ctx.publish(topics.WEIGHTS, msg_out)
+        if out.get("intervention"):
+            self.ctx.count("interventions")
+            log.info(
+                "intervention at update %d: weights %s", msg.update, [round(w, 2) for w in weights]
+            )
 
     def _on_report(self, key: str, msg: pb.InventoryReport) -> None:
         try:

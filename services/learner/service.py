@@ -38,7 +38,8 @@ class LearnerService:
         self.spec = load_world(tc.world)
         threads = cfg.learner_threads or max(1, (os.cpu_count() or 2) - cfg.sim_workers)
         torch.set_num_threads(threads)
-        self.learner = MAPPOLearner(self.spec, tc.ppo, obs_mode="hrl", seed=tc.seed)
+        obs_mode = "mixing" if tc.mode == "mixing" else "hrl"
+        self.learner = MAPPOLearner(self.spec, tc.ppo, obs_mode=obs_mode, seed=tc.seed)
         self.tracker = EpisodeTracker(self.spec, tc.stats_window)
         self.env_steps = 0
         self.wall_s = 0.0

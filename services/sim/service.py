@@ -50,6 +50,9 @@ class SimService:
         self.fallbacks = 0
         ctx.bus.subscribe(ctx.key(topics.POLICY), self._on_policy)
         ctx.bus.subscribe(ctx.key(topics.ASSIGNMENT, worker=cfg.worker), self._on_assignment)
+        self._weights: tuple[list[float], float] | None = None  # Mixing Board: (weights, lambda_t)
+        if self.worker.mixing:
+            ctx.bus.subscribe(ctx.key(topics.WEIGHTS), self._on_weights)
 
     # ---- bus callbacks (zenoh threads) ---------------------------------------------------------
     def _on_policy(self, key: str, msg: pb.PolicyWeights) -> None:
@@ -74,6 +77,33 @@ class SimService:
         local = env_ids - self.env_offset
         ok = (local >= 0) & (local < self.num_envs)
         self.answers.put((local[ok], request_ids[ok], options[ok]))
+
+    def _on_weights(self, key: str, msg: pb.WeightVector) -> None:
+        n = len(self.spec.targets)
+        w = list(msg.ema_weights)
+        if (
+            len(w) != n
+            or not all(np.isfinite(w))
+            or min(w) < 0
+            or not 0.0 <= msg.shaping_lambda <= 1.0
+        ):
+            self.ctx.count("rejected_weights")
+            log.warning(
+                "rejected weight vector: %d weights (want %d), lambda %s",
+                len(w),
+                n,
+                msg.shaping_lambda,
+            )
+            return
+        self._weights = (w, float(msg.shaping_lambda))
+
+    def _take_weights(self) -> None:
+        """The newest weights apply at the next rollout (an update boundary, thesis 5.7)."""
+        if self._weights is not None:
+            w, lam = self._weights
+            self._weights = None
+            self.worker.set_weights(np.asarray(w))
+            self.worker.shaping_lambda = lam
 
     # ---- commander link (called from the rollout loop) -------------------------------------------
     def _send_requests(self, req: Requests):
@@ -159,6 +189,8 @@ class SimService:
                 self.policy_event.wait(0.1)
             if ctx.stop.is_set():
                 break
+            if self.worker.mixing:
+                self._take_weights()
             t0 = time.perf_counter()
             ro = self.worker.collect()
             t1 = time.perf_counter()
