@@ -108,6 +108,7 @@ class ServiceContext:
         self._hb = threading.Thread(
             target=self._heartbeat_loop, name=f"{name}-heartbeat", daemon=True
         )
+        self.control_handlers: list = []  # callables(msg) for commands other than STOP
         self._control = self.bus.subscribe(topics.CONTROL.key(cfg.run_id), self._on_control)
 
     def ready(self) -> None:
@@ -130,11 +131,18 @@ class ServiceContext:
     def _on_control(self, key: str, msg: pb.Control) -> None:
         if msg.target and msg.target != self.name and not self.name.startswith(msg.target):
             return
-        if not msg.target and not self.obeys_broadcast_stop:
+        if (
+            not msg.target
+            and not self.obeys_broadcast_stop
+            and msg.command == pb.Control.COMMAND_STOP
+        ):
             return
         if msg.command == pb.Control.COMMAND_STOP:
             log.info("%s: STOP received (%s)", self.name, msg.reason or "no reason given")
             self.stop.set()
+            return
+        for handler in self.control_handlers:
+            handler(msg)
 
     def _heartbeat_loop(self) -> None:
         while True:

@@ -152,3 +152,27 @@ def test_mixing_board_over_the_bus_publishes_weights_every_update(tmp_path):
         assert list(v.subtasks) == [t.name for t in SPEC.targets]
         assert sum(v.ema_weights) == pytest.approx(v.budget_k, rel=1e-5)
         assert 0.01 <= v.shaping_lambda <= 1.0
+
+
+def test_alias_control_message_renames_a_target_for_the_mixing_board(tmp_path):
+    from dagcraft import topics
+    from dagcraft.bus import Bus, Router, wait_for
+    from dagcraft.proto import pb
+    from dagcraft.service import ServiceConfig, ServiceContext
+    from dagcraft.services.commander.service import CommanderService
+
+    cfg_file = tmp_path / "mix.yaml"
+    cfg_file.write_text("name: alias\nmode: mixing\ncommander: {backend: scripted}\n")
+    with Router() as router, Bus.connect(router.endpoint, name="ops") as ops:
+        svc_cfg = ServiceConfig(config=str(cfg_file), run_id="alias", connect=router.endpoint)
+        with ServiceContext("commander", svc_cfg) as ctx:
+            svc = CommanderService(svc_cfg, ctx)
+            key = topics.CONTROL.key("alias")
+            assert ops.wait_for_subscribers(key, 5.0)
+            bad = pb.Control(command=pb.Control.COMMAND_ALIAS, aliases={"nowhere": "X"})
+            ops.publish(key, bad)
+            ok = pb.Control(command=pb.Control.COMMAND_ALIAS, aliases={"workbench": "Zylorg"})
+            ops.publish(key, ok)
+            assert wait_for(lambda: svc.board.aliases.get("workbench") == "Zylorg", 5.0)
+            assert ctx.counters.get("rejected_aliases") == 1
+            assert not ctx.stop.is_set()

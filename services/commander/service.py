@@ -46,7 +46,21 @@ class CommanderService:
                 self.spec, tc.mixing, scripted=tc.commander.backend == "scripted"
             )
             ctx.bus.subscribe(ctx.key(topics.STATS), self._on_stats)
+            ctx.control_handlers.append(self._on_control)
         ctx.bus.subscribe(topics.INVENTORY.subscription(cfg.run_id), self._on_report)
+
+    def _on_control(self, msg: pb.Control) -> None:
+        """ALIAS: rename targets in the prompt space now (semantic shift by message)."""
+        if msg.command != pb.Control.COMMAND_ALIAS:
+            return
+        for target, display in msg.aliases.items():
+            try:
+                self.board.set_alias(target, display)
+            except ValueError as exc:
+                self.ctx.count("rejected_aliases")
+                log.warning("alias %s -> %s refused: %s", target, display, exc)
+                continue
+            log.info("alias: %s is now shown as %r", target, display)
 
     def _on_stats(self, key: str, msg: pb.TrainingStats) -> None:
         """One PPO update: the board may intervene; the weights and lambda_t in force are
