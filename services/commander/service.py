@@ -81,6 +81,13 @@ class CommanderService:
         out = self.board.on_update(update=int(msg.update), completion=completion,
                                    td_mean=list(msg.td_error_mean) or [0.0], td_var=td_var,
                                    mean_env_reward=float(msg.mean_episode_return))  # fmt: skip
+        for q in out.get("queries", []):  # every weight query lands in the recording
+            self.ctx.publish(topics.QUERY_LOG, pb.CommanderQueryLog(
+                kind=pb.CommanderQueryLog.KIND_WEIGHTS, backend=str(q.get("backend", "")),
+                prompt=q.get("prompt", ""), raw_reply=q.get("raw_reply", ""), error=q.get("error", ""),
+                cache_hit=bool(q.get("cache_hit")), attempt=int(q.get("attempt") or 0),
+                latency_s=float(q.get("latency_s") or 0.0),
+            ))  # fmt: skip
         vec = out.get("weight_vector") or {}
         weights = [float(w) for w in self.board.weights]
         msg_out = pb.WeightVector(
