@@ -22,6 +22,7 @@ from dagcraft.services.learner.mappo import MAPPOLearner
 from dagcraft.services.learner.progress import EpisodeTracker, finish_stats
 from dagcraft.services.sim.worker import SimWorker
 from dagcraft.world import WorldSpec, load_world
+from dagcraft.yamlpos import ConfigError
 
 log = logging.getLogger("dagcraft.train")
 
@@ -76,11 +77,6 @@ class Trainer:
         """After a PPO update: the Mixing Board sees the stats; its weights and lambda_t reach the
         planner and the shaping at this update boundary (thesis 5.7)."""
         real = ro.masks
-        shift = self.cfg.shift
-        if shift.at_update is not None and stats["update"] == shift.at_update:
-            for target, display in shift.aliases.items():
-                self.board.set_alias(target, display)
-            log.info("semantic shift at update %d: %s", stats["update"], shift.aliases)
         out = self.board.on_update(
             update=stats["update"],
             completion=stats["completion"],
@@ -131,6 +127,10 @@ def build_trainer(cfg: TrainConfig, spec: WorldSpec | None = None) -> Trainer:
         from dagcraft.services.commander.mixing import MixingBoard
 
         board = MixingBoard(spec, cfg.mixing, scripted=cfg.commander.backend == "scripted")
+        try:
+            board.schedule_shift(cfg.shift.at_update, cfg.shift.aliases)
+        except ValueError as exc:  # a typo fails now, not 500 updates into the run
+            raise ConfigError(f"config: shift: {exc}") from None
         worker.set_weights(np.asarray(board.weights))
     run_dir = Path(cfg.run_dir or Path("runs") / cfg.name)
     tracker = EpisodeTracker(spec, cfg.stats_window)

@@ -176,3 +176,13 @@ def test_alias_control_message_renames_a_target_for_the_mixing_board(tmp_path):
             assert wait_for(lambda: svc.board.aliases.get("workbench") == "Zylorg", 5.0)
             assert ctx.counters.get("rejected_aliases") == 1
             assert not ctx.stop.is_set()
+
+
+def test_a_shift_naming_an_unknown_target_fails_at_start_not_mid_run(tmp_path):
+    from dagcraft.yamlpos import ConfigError
+
+    cfg = load_config(CONFIGS / "mixing_shift_furnace.yaml")
+    cfg.num_envs, cfg.num_steps, cfg.run_dir = 8, 16, str(tmp_path)
+    cfg.shift.aliases = {"workbnech": "Furnace"}
+    with pytest.raises(ConfigError, match="workbnech"):
+        build_trainer(cfg)

@@ -1051,6 +1051,7 @@ class MixingBoard:
         n = len(spec.targets)
         self.weights = np.full(n, self.K / n, np.float64)
         self.aliases: dict[str, str] = dict(spec.display_names)
+        self._shift: tuple[int, dict[str, str]] | None = None
         self.scripted: ScriptedWeights | None = None
         self.bridge: WeightBridge | None = None
         common = {"max_retries": cfg.max_retries, "backoff_base_s": cfg.backoff_base_s}
@@ -1088,6 +1089,22 @@ class MixingBoard:
             raise ValueError("a display name must be a non-empty string")
         weight_keys(self.spec, {**self.aliases, target_name: new_display})  # no key collision
         self.aliases[target_name] = new_display  # in place: the scripted backend reads it live
+
+    def schedule_shift(self, at_update: int | None, aliases: Mapping[str, str]) -> None:
+        """Semantic shift at an update (thesis 7.4.3): the aliases are checked now (unknown
+        target, empty name, key collision -> ValueError) and applied by ``on_update(at_update)``."""
+        if at_update is None or not aliases:
+            self._shift = None
+            return
+        for target, display in aliases.items():
+            if target not in self.spec.target_index:
+                raise ValueError(
+                    f"shift: unknown target '{target}' (targets: {', '.join(self.spec.target_index)})"
+                )
+            if not isinstance(display, str) or not display.strip():
+                raise ValueError(f"shift: target '{target}' needs a non-empty display name")
+        weight_keys(self.spec, {**self.aliases, **aliases})
+        self._shift = (int(at_update), dict(aliases))
 
     def report(
         self,
@@ -1132,6 +1149,10 @@ class MixingBoard:
         intervention or a rollback, else None), ``rolled_back``, ``trigger`` (the fired
         :class:`TriggerResult` as a dict, or None), ``queries`` (the replies taken, for query
         logs), ``parse_error`` and ``counters``. Every value is plain JSON-able Python."""
+        shift = self._shift
+        if shift is not None and update == shift[0]:
+            for target, display in shift[1].items():
+                self.set_alias(target, display)
         tm, tv = _agents(td_mean), _agents(td_var)
         td_m = float(tm.mean()) if tm.size else math.nan
         td_v = float(tv.mean()) if tv.size else math.nan

@@ -72,11 +72,6 @@ class CommanderService:
                 "rejected training stats: subtasks %s are not the world's", sorted(completion)
             )
             return
-        shift = self.tc.shift
-        if shift.at_update is not None and msg.update == shift.at_update:
-            for target, display in shift.aliases.items():
-                self.board.set_alias(target, display)
-            log.info("semantic shift at update %d: %s", msg.update, shift.aliases)
         td_var = float(np.mean(msg.td_error_var)) if msg.td_error_var else 0.0
         out = self.board.on_update(update=int(msg.update), completion=completion,
                                    td_mean=list(msg.td_error_mean) or [0.0], td_var=td_var,
