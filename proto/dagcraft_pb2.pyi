@@ -388,7 +388,7 @@ class Heartbeat(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., service: _Optional[str] = ..., pid: _Optional[int] = ..., uptime_s: _Optional[float] = ..., state: _Optional[_Union[Heartbeat.State, str]] = ..., queue_depth: _Optional[int] = ..., policy_version: _Optional[int] = ..., counters: _Optional[_Mapping[str, int]] = ..., detail: _Optional[str] = ...) -> None: ...
 
 class CommanderQueryLog(_message.Message):
-    __slots__ = ("header", "request_id", "kind", "backend", "model", "prompt", "raw_reply", "parsed_json", "latency_s", "cache_hit", "error", "attempt", "n_envs_served")
+    __slots__ = ("header", "request_id", "kind", "backend", "model", "prompt", "raw_reply", "parsed_json", "latency_s", "cache_hit", "error", "attempt", "n_envs_served", "fallback", "reasoning", "repaired", "n_states")
     class Kind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         KIND_UNSPECIFIED: _ClassVar[CommanderQueryLog.Kind]
@@ -414,6 +414,10 @@ class CommanderQueryLog(_message.Message):
     ERROR_FIELD_NUMBER: _ClassVar[int]
     ATTEMPT_FIELD_NUMBER: _ClassVar[int]
     N_ENVS_SERVED_FIELD_NUMBER: _ClassVar[int]
+    FALLBACK_FIELD_NUMBER: _ClassVar[int]
+    REASONING_FIELD_NUMBER: _ClassVar[int]
+    REPAIRED_FIELD_NUMBER: _ClassVar[int]
+    N_STATES_FIELD_NUMBER: _ClassVar[int]
     header: Header
     request_id: int
     kind: CommanderQueryLog.Kind
@@ -427,7 +431,11 @@ class CommanderQueryLog(_message.Message):
     error: str
     attempt: int
     n_envs_served: int
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., request_id: _Optional[int] = ..., kind: _Optional[_Union[CommanderQueryLog.Kind, str]] = ..., backend: _Optional[str] = ..., model: _Optional[str] = ..., prompt: _Optional[str] = ..., raw_reply: _Optional[str] = ..., parsed_json: _Optional[str] = ..., latency_s: _Optional[float] = ..., cache_hit: _Optional[bool] = ..., error: _Optional[str] = ..., attempt: _Optional[int] = ..., n_envs_served: _Optional[int] = ...) -> None: ...
+    fallback: bool
+    reasoning: str
+    repaired: bool
+    n_states: int
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., request_id: _Optional[int] = ..., kind: _Optional[_Union[CommanderQueryLog.Kind, str]] = ..., backend: _Optional[str] = ..., model: _Optional[str] = ..., prompt: _Optional[str] = ..., raw_reply: _Optional[str] = ..., parsed_json: _Optional[str] = ..., latency_s: _Optional[float] = ..., cache_hit: _Optional[bool] = ..., error: _Optional[str] = ..., attempt: _Optional[int] = ..., n_envs_served: _Optional[int] = ..., fallback: _Optional[bool] = ..., reasoning: _Optional[str] = ..., repaired: _Optional[bool] = ..., n_states: _Optional[int] = ...) -> None: ...
 
 class Control(_message.Message):
     __slots__ = ("header", "command", "token", "aliases", "at_update", "reason", "target")
