@@ -82,6 +82,14 @@ def rollout_from_msg(msg: pb.RolloutBatch, spec: WorldSpec) -> Rollout:
     for k in _RAW:
         shape = (t_len + 1, n, agents) if k in ("x", "y", "hp") else (t_len + 1, n)
         raw[k] = get(f"raw.{k}", shape)
+        # integers (agent HP may be fractional); NaN or inf would become a non-finite state
+        kinds = "iuf" if k == "hp" else "iu"
+        if raw[k].dtype.kind not in kinds or not np.isfinite(raw[k]).all():
+            raise ValueError(f"rollout: raw.{k} has dtype {raw[k].dtype} or non-finite values")
+    enemy_hp = spec.enemy.hp if spec.enemy is not None else 0
+    for k, hi in (("hp", spec.agent_hp), ("ehp", enemy_hp), ("t", spec.episode_length)):
+        if (raw[k] < 0).any() or (raw[k] > hi).any():
+            raise ValueError(f"rollout: raw.{k} is outside [0, {hi}]")
     if (raw["bits"].astype(np.int64) >= 1 << len(spec.items)).any() or (raw["bits"] < 0).any():
         raise ValueError("rollout: raw.bits names items the world does not have")
     for k in ("x", "ex"):
@@ -194,6 +202,10 @@ def requests_to_msg(req, spec: WorldSpec, *, worker: int, env_offset: int, env_s
     )
 
 
+#: Largest ``Trigger`` value (proto3 enums are open: a sender may put any number there).
+_MAX_TRIGGER = max(pb.Trigger.values())
+
+
 def report_from_msg(msg: pb.InventoryReport, spec: WorldSpec) -> dict[str, np.ndarray]:
     k, a, n_items = len(msg.env_ids), spec.n_agents, len(spec.items)
     if msg.n_agents != a or msg.n_items != n_items:
@@ -212,13 +224,16 @@ def report_from_msg(msg: pb.InventoryReport, spec: WorldSpec) -> dict[str, np.nd
     options = np.array(msg.options, np.int64).reshape(k, a)
     if (options < 0).any() or (options >= len(spec.options)).any():
         raise ValueError("report: option out of range")
+    triggers = np.array(msg.triggers, np.int64).reshape(k, a)
+    if (triggers < 0).any() or (triggers > _MAX_TRIGGER).any():
+        raise ValueError(f"report: trigger out of range [0, {_MAX_TRIGGER}]")
     return {
         "env_ids": np.array(msg.env_ids, np.int64),
         "request_ids": np.array(msg.request_ids, np.uint64),
         "bits": (inv << np.arange(n_items)).sum(axis=1),
         "options": options,
         "ages": np.array(msg.option_age, np.int64).reshape(k, a),
-        "triggers": np.array(msg.triggers, np.int64).reshape(k, a),
+        "triggers": triggers,
     }
 
 

@@ -8,6 +8,7 @@ an unknown key in a config file is an error naming the file, line and key.
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -199,7 +200,13 @@ def _build(doc: Located, path: tuple, data: Any, cls):
         if key not in names:
             raise doc.error((*path, key), f"unknown key (allowed: {', '.join(sorted(names))})")
         kwargs[key] = _coerce(doc, (*path, key), value, hints[key])
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as exc:  # a section's own checks (__post_init__)
+        # name the key the message is about when it names one (the line is the key's)
+        text = str(exc)
+        named = [k for k in kwargs if re.search(rf"\b{re.escape(str(k))}\b", text)]
+        raise doc.error((*path, named[0]) if named else path, text) from None
 
 
 def parse_config(doc: Located) -> TrainConfig:
