@@ -110,6 +110,32 @@ def build_parser() -> argparse.ArgumentParser:
                    help="only render the recorded frames to a GIF (no bus)")  # fmt: skip
     p.add_argument("--env-id", type=int, default=None, help="--render: which env (default: first)")
 
+    p = sub.add_parser("experiment", help="the runs of the thesis's chapter 7 (experiments/*.yaml)")
+    esub = p.add_subparsers(dest="experiment", required=True)
+    q = esub.add_parser("list", help="every experiment, its run mode, seeds, budget and needs")
+    q.add_argument(
+        "--dir", type=Path, default=None, help="experiments folder (default: experiments/)"
+    )
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q = esub.add_parser("run", help="run one experiment, every seed recording an MCAP file")
+    q.add_argument("name", help="experiment name (experiments/NAME.yaml) or a YAML path")
+    q.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1 (default: the file's)")
+    q.add_argument("--out", type=Path, default=Path("runs/experiments"))
+    q.add_argument("--budget", type=int, default=None, help="override the env-step budget")
+    q.add_argument("--overwrite", action="store_true", help="replace existing seed folders")
+    q.add_argument(
+        "--dir", type=Path, default=None, help="experiments folder (default: experiments/)"
+    )
+    q.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    p = sub.add_parser(
+        "report", help="tables 8-10 and the figures of chapter 7 from MCAP recordings"
+    )
+    p.add_argument("runs", type=Path, nargs="+", metavar="RUN_DIR",
+                   help="seed folders, experiment folders or a folder of experiments")  # fmt: skip
+    p.add_argument("--out", type=Path, default=Path("runs/report"))
+    p.add_argument("--title", default="dagcraft experiments report")
+
     bench = sub.add_parser("bench", help="benchmarks (print numbers)")
     bsub = bench.add_subparsers(dest="bench", required=True)
     p = bsub.add_parser("sim", help="simulator throughput with random actions")
@@ -235,6 +261,42 @@ def _dispatch(args: argparse.Namespace) -> int:
                  trainer.worker.env_steps, trainer.wall_s, trainer.checkpoint_path)  # fmt: skip
         if s is not None:
             log.info("final completion: %s", {k: round(v, 3) for k, v in s["completion"].items()})
+        return 0
+
+    if args.command == "experiment":
+        from dagcraft import experiments
+
+        if args.experiment == "list":
+            exps = experiments.list_experiments(args.dir)
+            rows = [{"name": e.name, "run": e.run, "seeds": e.seeds, "budget": e.budget,
+                     "needs": e.needs, "runnable": e.blocked is None, "description": e.description}
+                    for e in exps]  # fmt: skip
+            if args.json:
+                print(json.dumps(rows))
+            else:
+                for r in rows:
+                    state = "ready" if r["runnable"] else "blocked"
+                    print(f"{r['name']:30s} {r['run']:10s} {state:8s} seeds={r['seeds']} "
+                          f"budget={r['budget']} needs={','.join(r['needs']) or '-'}")  # fmt: skip
+            return 0
+        exp = experiments.find_experiment(args.name, args.dir)
+        seeds = list(range(args.seeds)) if args.seeds else None
+        results = experiments.run_experiment(exp, seeds=seeds, out=args.out, overwrite=args.overwrite,
+                                             progress=not args.no_progress, budget=args.budget)  # fmt: skip
+        for r in results:
+            print(json.dumps({"experiment": r.experiment, "seed": r.seed, "wall_s": round(r.wall_s, 1),
+                              "env_steps": r.env_steps, "recordings": [str(p) for p in r.recordings]}))  # fmt: skip
+        return 0
+
+    if args.command == "report":
+        from dagcraft.report import build_report
+
+        try:
+            path = build_report(args.runs, args.out, title=args.title)
+        except ValueError as exc:
+            log.error("report: %s", exc)
+            return 1
+        print(path)
         return 0
 
     if args.command == "bench" and args.bench == "train":

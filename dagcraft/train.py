@@ -162,10 +162,14 @@ def train(
     progress: bool = True,
     max_updates: int | None = None,
     callback: Callable[[Trainer, dict], bool | None] | None = None,
+    setup: Callable[[Trainer], None] | None = None,
 ) -> Trainer:
     """Train until ``cfg.total_steps`` env steps (or ``max_updates``, or the callback returns
-    True). Writes ``stats.jsonl`` and checkpoints under the run directory."""
+    True). Writes ``stats.jsonl`` and checkpoints under the run directory. ``setup`` sees the
+    wired trainer before the first update (the experiment runner hooks its MCAP recording in)."""
     trainer = build_trainer(cfg)
+    if setup is not None:
+        setup(trainer)
     if resume:
         if not trainer.checkpoint_path.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {trainer.checkpoint_path}")

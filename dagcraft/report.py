@@ -1,0 +1,559 @@
+"""The chapter-7 report, computed from MCAP recordings only (``dagcraft report RUN_DIR...``).
+
+Input: folders holding ``*.mcap`` recordings. A folder with recordings is one run (one seed);
+its configuration label is its parent folder's name when it is called ``seed-N`` (what
+``dagcraft experiment run`` writes: ``<out>/<experiment>/seed-<N>/``), else its own name. A
+folder without recordings is searched one and two levels down, so the experiments' output
+root, an experiment folder or single seed folders can be given.
+
+What is read, per run (every segment, in order):
+
+* ``TrainingStats`` (one per update): env steps, completion per subtask (over the learner's
+  window of the last finished episodes), mean episode return, TD error mean and variance per
+  agent, max/mean approx-KL, the KL early-stop flag, wall time;
+* ``WeightVector`` (Mixing Board): the weights in force and lambda_t after each update;
+* ``InventoryReport``: the staleness resets (agents whose trigger is ``TRIGGER_STALE``) and the
+  env requests to the commander; ``CommanderQueryLog``: backend calls and distinct states asked;
+* ``EpisodeSummary``: the number of finished episodes recorded.
+
+Tables (rows and columns as in the thesis, one column per configuration, seeds aggregated):
+
+* Table 8, first breakthrough: the env step of the first TrainingStats whose completion rate of
+  the subtask is > 0;
+* Table 9, stability: mean and peak of the per-update max-KL, KL early stops, staleness resets,
+  commander requests and backend calls, final TD error (mean over the last 100 updates) and mean
+  TD error (all updates) -- TD error = the learner's per-update mean TD error, averaged over
+  agents;
+* Table 10, steps to 90%: the env step of the first TrainingStats with completion >= 0.9 once at
+  least ``min_episodes`` episodes have finished (earlier, the window holds a handful of episodes
+  and one lucky one reads as 100%).
+
+Figures (PNG, matplotlib Agg): completion curves, reward curves, weight evolution, max-KL per
+update with the 0.015 line, TD-error variance; mean over seeds with a min-max band.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dagcraft.proto import pb
+from dagcraft.services.monitor.recorder import decode, read_messages
+
+KL_THRESHOLD = 0.015
+"""The target-KL line drawn on the KL figure (thesis Table 7, delta = 0.015)."""
+FINAL_UPDATES = 100
+"""Table 9's "final TD error" averages the last this many updates (as the thesis)."""
+MIN_EPISODES = 1000
+"""Table 10 counts a 90% crossing only once this many episodes have finished (the window)."""
+
+_SEED_DIR = re.compile(r"^seed-?(\d+)$")
+_TOPICS = [
+    "dagcraft/*/learner/stats",
+    "dagcraft/*/commander/weights",
+    "dagcraft/*/commander/query_log",
+    "dagcraft/*/sim/*/inventory",
+    "dagcraft/*/sim/*/episode",
+]
+
+
+@dataclass
+class RunData:
+    """What one recorded run (one seed) holds, as arrays over its updates."""
+
+    path: Path
+    label: str
+    seed: str
+    files: list[Path]
+    subtasks: list[str] = field(default_factory=list)
+    update: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    env_steps: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    episodes: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    completion: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    goal: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    mean_return: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    td_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    td_var: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    kl_max: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    kl_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    early_stop: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    wall_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    targets: list[str] = field(default_factory=list)
+    weight_update: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    weights: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    shaping_lambda: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    interventions: int = 0
+    staleness_resets: int = 0
+    env_requests: int = 0
+    backend_calls: int = 0
+    states_asked: int = 0
+    weight_queries: int = 0
+    episodes_recorded: int = 0
+    recording_s: float = 0.0
+
+    @property
+    def n_updates(self) -> int:
+        return len(self.update)
+
+    def weight_steps(self) -> np.ndarray:
+        """Env steps at which each weight vector took effect (the update it names)."""
+        if not len(self.weight_update):
+            return np.zeros(0)
+        lookup = dict(zip(self.update.tolist(), self.env_steps.tolist(), strict=True))
+        last = int(self.env_steps[-1]) if len(self.env_steps) else 0
+        return np.array([lookup.get(int(u) - 1, last) for u in self.weight_update], float)
+
+
+def find_runs(paths: list[Path]) -> list[Path]:
+    """Folders holding recordings: each given folder, else its children, else grandchildren."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_file() and p.suffix == ".mcap":
+            out.append(p.parent)
+        elif any(p.glob("*.mcap")):
+            out.append(p)
+        else:
+            kids = sorted(d for d in p.glob("*/") if any(d.glob("*.mcap")))
+            kids = kids or sorted(d for d in p.glob("*/*/") if any(d.glob("*.mcap")))
+            out.extend(kids)
+    seen, uniq = set(), []
+    for d in out:
+        if d.resolve() not in seen:
+            seen.add(d.resolve())
+            uniq.append(d)
+    if not uniq:
+        raise ValueError(f"no MCAP recordings under {', '.join(map(str, paths))}")
+    return uniq
+
+
+def label_of(run_dir: Path) -> tuple[str, str]:
+    """(configuration label, seed) from the folder layout ``<label>/seed-<N>``."""
+    m = _SEED_DIR.match(run_dir.name)
+    if m:
+        return run_dir.parent.name, m.group(1)
+    return run_dir.name, "0"
+
+
+def load_run(run_dir: Path) -> RunData:
+    """Read one run's recordings (every segment, in order) into arrays."""
+    label, seed = label_of(run_dir)
+    files = sorted(run_dir.glob("*.mcap"))
+    run = RunData(path=run_dir, label=label, seed=seed, files=files)
+    stats: list[pb.TrainingStats] = []
+    vectors: list[pb.WeightVector] = []
+    t_first, t_last = math.inf, -math.inf
+    for f in files:
+        for rec in read_messages(f, _TOPICS):
+            t_first, t_last = min(t_first, rec.log_time_ns), max(t_last, rec.log_time_ns)
+            msg = decode(rec)
+            if isinstance(msg, pb.TrainingStats):
+                stats.append(msg)
+            elif isinstance(msg, pb.WeightVector):
+                vectors.append(msg)
+            elif isinstance(msg, pb.InventoryReport):
+                run.env_requests += len(msg.env_ids)
+                run.staleness_resets += sum(t == pb.TRIGGER_STALE for t in msg.triggers)
+            elif isinstance(msg, pb.CommanderQueryLog):
+                if msg.kind == pb.CommanderQueryLog.KIND_WEIGHTS:
+                    run.weight_queries += 1
+                else:
+                    run.backend_calls += 1
+                    run.states_asked += msg.n_states
+            elif isinstance(msg, pb.EpisodeSummary):
+                run.episodes_recorded += 1
+    if not stats:
+        raise ValueError(f"{run_dir}: the recording holds no TrainingStats")
+    run.recording_s = (t_last - t_first) / 1e9 if t_last > t_first else 0.0
+    stats.sort(key=lambda s: s.update)
+    run.subtasks = list(stats[0].subtasks)
+    run.update = np.array([s.update for s in stats], np.int64)
+    run.env_steps = np.array([s.env_steps for s in stats], np.int64)
+    run.episodes = np.array([s.episodes for s in stats], np.int64)
+    run.completion = np.array(
+        [[dict(zip(s.subtasks, s.completion_rates, strict=True))[n] for n in run.subtasks]
+         for s in stats], float)  # fmt: skip
+    run.goal = np.array([s.goal_success_rate for s in stats], float)
+    run.mean_return = np.array([s.mean_episode_return for s in stats], float)
+    run.td_mean = np.array([np.mean(s.td_error_mean) if s.td_error_mean else np.nan for s in stats])
+    run.td_var = np.array([np.mean(s.td_error_var) if s.td_error_var else np.nan for s in stats])
+    run.kl_max = np.array([s.approx_kl_max for s in stats], float)
+    run.kl_mean = np.array([s.approx_kl_mean for s in stats], float)
+    run.early_stop = np.array([s.early_stop for s in stats], bool)
+    run.wall_s = np.array([s.wall_s for s in stats], float)
+    if vectors:
+        vectors.sort(key=lambda v: v.update)
+        run.targets = list(vectors[0].subtasks)
+        run.weight_update = np.array([v.update for v in vectors], np.int64)
+        run.weights = np.array([list(v.ema_weights) for v in vectors], float)
+        run.shaping_lambda = np.array([v.shaping_lambda for v in vectors], float)
+        run.interventions = len({v.intervention_id for v in vectors if v.intervention_id})
+    return run
+
+
+# ---- per-run numbers ----------------------------------------------------------------------------
+def first_step(run: RunData, subtask: str, threshold: float, strict: bool,
+               min_episodes: int = 0) -> int | None:  # fmt: skip
+    """Env step of the first update whose completion of ``subtask`` is > (strict) or >=
+    ``threshold``, counting only updates with at least ``min_episodes`` finished episodes."""
+    j = run.subtasks.index(subtask)
+    c = run.completion[:, j]
+    hit = (c > threshold) if strict else (c >= threshold)
+    hit &= run.episodes >= min_episodes
+    idx = np.flatnonzero(hit)
+    return int(run.env_steps[idx[0]]) if len(idx) else None
+
+
+def breakthrough(run: RunData) -> dict[str, int | None]:
+    """Table 8 for one run: first env step with a completion rate > 0, per subtask."""
+    return {s: first_step(run, s, 0.0, strict=True) for s in run.subtasks}
+
+
+def steps_to(
+    run: RunData, level: float = 0.9, min_episodes: int = MIN_EPISODES
+) -> dict[str, int | None]:
+    """Table 10 for one run: first env step with completion >= ``level``, per subtask."""
+    return {
+        s: first_step(run, s, level, strict=False, min_episodes=min_episodes) for s in run.subtasks
+    }
+
+
+def stability(run: RunData, final_updates: int = FINAL_UPDATES) -> dict[str, float]:
+    """Table 9 for one run."""
+    return {
+        "updates": run.n_updates,
+        "kl_max_mean": float(np.mean(run.kl_max)),
+        "kl_max_peak": float(np.max(run.kl_max)),
+        "kl_early_stops": int(run.early_stop.sum()),
+        "staleness_resets": run.staleness_resets,
+        "env_requests": run.env_requests,
+        "backend_calls": run.backend_calls + run.weight_queries,
+        "states_asked": run.states_asked,
+        "td_final": float(np.nanmean(run.td_mean[-final_updates:])),
+        "td_mean": float(np.nanmean(run.td_mean)),
+        "td_var_mean": float(np.nanmean(run.td_var)),
+        "td_var_peak": float(np.nanmax(run.td_var)),
+        "interventions": run.interventions,
+        "env_steps": int(run.env_steps[-1]),
+        "wall_s": float(run.wall_s[-1]),
+        "final_goal": float(run.goal[-1]),
+        "final_return": float(run.mean_return[-1]),
+    }
+
+
+# ---- aggregation and formatting ---------------------------------------------------------------
+def group_runs(runs: list[RunData]) -> dict[str, list[RunData]]:
+    groups: dict[str, list[RunData]] = defaultdict(list)
+    for r in runs:
+        groups[r.label].append(r)
+    return dict(groups)
+
+
+def fmt_steps(v: float | None) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "—"
+    if v >= 1e6:
+        return f"{v / 1e6:.2f}M"
+    if v >= 1e3:
+        return f"{v / 1e3:.1f}k"
+    return f"{v:.0f}"
+
+
+def step_cell(values: list[int | None]) -> str:
+    """Mean over the seeds that got there, the range when several did, and k/n when some
+    never did ("—" = no seed reached it within the budget)."""
+    got = [v for v in values if v is not None]
+    if not got:
+        return "—"
+    cell = fmt_steps(float(np.mean(got)))
+    if len(got) > 1:
+        cell += f" ({fmt_steps(min(got))}–{fmt_steps(max(got))})"
+    if len(got) < len(values):
+        cell += f" [{len(got)}/{len(values)} seeds]"
+    return cell
+
+
+def num_cell(values: list[float], fmt: str) -> str:
+    vals = [v for v in values if v is not None and not math.isnan(v)]
+    if not vals:
+        return "—"
+    cell = format(float(np.mean(vals)), fmt)
+    if len(vals) > 1:
+        cell += f" ({format(min(vals), fmt)}–{format(max(vals), fmt)})"
+    return cell
+
+
+def md_table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def compute_tables(groups: dict[str, list[RunData]], min_episodes: int = MIN_EPISODES) -> dict:
+    """Every number of Tables 8-10 per configuration and seed (JSON-able)."""
+    out: dict = {"configs": list(groups), "table8": {}, "table9": {}, "table10": {}, "runs": []}
+    for label, runs in groups.items():
+        out["table8"][label] = [breakthrough(r) for r in runs]
+        out["table9"][label] = [stability(r) for r in runs]
+        out["table10"][label] = [steps_to(r, 0.9, min_episodes) for r in runs]
+        for r in runs:
+            out["runs"].append({
+                "config": label, "seed": r.seed, "path": str(r.path),
+                "files": [f.name for f in r.files], "updates": r.n_updates,
+                "env_steps": int(r.env_steps[-1]), "wall_s": float(r.wall_s[-1]),
+                "recording_s": r.recording_s, "episodes_recorded": r.episodes_recorded,
+            })  # fmt: skip
+    return out
+
+
+_T9_ROWS = [
+    ("Mean max D_KL", "kl_max_mean", ".4f"),
+    ("Peak max D_KL", "kl_max_peak", ".3f"),
+    ("KL early-stop triggers", "kl_early_stops", ".0f"),
+    ("Updates", "updates", ".0f"),
+    ("Staleness resets (total)", "staleness_resets", ".0f"),
+    ("Commander requests (env-level)", "env_requests", ".0f"),
+    ("Commander backend calls", "backend_calls", ".0f"),
+    ("Distinct states asked", "states_asked", ".0f"),
+    ("Mixing Board interventions", "interventions", ".0f"),
+    (f"Final TD error (last {FINAL_UPDATES} updates)", "td_final", ".4f"),
+    ("Mean TD error (all updates)", "td_mean", ".4f"),
+    ("Mean TD-error variance", "td_var_mean", ".4f"),
+    ("Peak TD-error variance", "td_var_peak", ".4f"),
+    ("Final goal rate (last window)", "final_goal", ".3f"),
+    ("Env steps", "env_steps", ".3g"),
+    ("Learner wall time (s)", "wall_s", ".0f"),
+]
+
+
+def markdown_tables(tables: dict, subtasks: list[str]) -> dict[str, str]:
+    configs = tables["configs"]
+    t8 = [[s] + [step_cell([r[s] for r in tables["table8"][c]]) for c in configs] for s in subtasks]
+    t10 = [
+        [s] + [step_cell([r[s] for r in tables["table10"][c]]) for c in configs] for s in subtasks
+    ]
+    t9 = [[name] + [num_cell([r[key] for r in tables["table9"][c]], fmt) for c in configs]
+          for name, key, fmt in _T9_ROWS]  # fmt: skip
+    header = ["Subtask", *configs]
+    return {
+        "table8": md_table(header, t8),
+        "table9": md_table(["Metric", *configs], t9),
+        "table10": md_table(header, t10),
+    }
+
+
+# ---- figures ---------------------------------------------------------------------------------------
+def _band(xs: list[np.ndarray], ys: list[np.ndarray], points: int = 300):
+    """Mean and min-max of several seeds' curves on one grid of env steps (a seed contributes
+    only within its own range)."""
+    top = max(float(x[-1]) for x in xs)
+    grid = np.linspace(0.0, top, points)
+    stack = np.full((len(xs), points), np.nan)
+    for i, (x, y) in enumerate(zip(xs, ys, strict=True)):
+        inside = (grid >= x[0]) & (grid <= x[-1])
+        stack[i, inside] = np.interp(grid[inside], x, y)
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return grid, np.nanmean(stack, 0), np.nanmin(stack, 0), np.nanmax(stack, 0)
+
+
+def _plot_band(ax, xs, ys, label, color):
+    grid, mean, lo, hi = _band(xs, ys)
+    ax.plot(grid, mean, color=color, lw=1.2, label=label)
+    if len(xs) > 1:
+        ax.fill_between(grid, lo, hi, color=color, alpha=0.2, lw=0)
+
+
+def _colors(n: int):
+    import matplotlib
+
+    cmap = matplotlib.colormaps["tab10"]
+    return [cmap(i % 10) for i in range(n)]
+
+
+def _steps_axis(ax):
+    ax.set_xlabel("env steps")
+    ax.ticklabel_format(axis="x", style="sci", scilimits=(6, 6))
+    ax.grid(alpha=0.3)
+
+
+def draw_figures(
+    groups: dict[str, list[RunData]], out: Path, subtasks: list[str]
+) -> dict[str, Path]:
+    """The PNG figures; returns name -> path (a figure with nothing to show is skipped)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    colors = dict(zip(groups, _colors(len(groups)), strict=True))
+    figs: dict[str, Path] = {}
+
+    def save(fig, name):
+        path = out / f"{name}.png"
+        fig.savefig(path, dpi=72)
+        plt.close(fig)
+        figs[name] = path
+
+    # completion curves (Figures 19, 22, 23)
+    cols = 3
+    rows = math.ceil(len(subtasks) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(11, 2.6 * rows), sharex=True, squeeze=False)
+    for k, s in enumerate(subtasks):
+        ax = axes[k // cols][k % cols]
+        for label, runs in groups.items():
+            have = [r for r in runs if s in r.subtasks]
+            if have:
+                j = [r.subtasks.index(s) for r in have]
+                _plot_band(ax, [r.env_steps for r in have],
+                           [r.completion[:, i] for r, i in zip(have, j, strict=True)], label, colors[label])  # fmt: skip
+        ax.set_title(s, fontsize=9)
+        ax.set_ylim(-0.02, 1.02)
+        _steps_axis(ax)
+    for k in range(len(subtasks), rows * cols):
+        axes[k // cols][k % cols].axis("off")
+    axes[0][0].legend(fontsize=7, loc="lower right")
+    fig.suptitle("Subtask completion rate (last finished episodes window)", fontsize=10)
+    fig.tight_layout()
+    save(fig, "completion")
+
+    # reward curves (Figures 21, 24)
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for label, runs in groups.items():
+        _plot_band(
+            ax, [r.env_steps for r in runs], [r.mean_return for r in runs], label, colors[label]
+        )
+    ax.set_ylabel("mean episode return (env reward)")
+    _steps_axis(ax)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    save(fig, "reward")
+
+    # weight evolution (Figure 20)
+    mixing = {
+        label: runs for label, runs in groups.items() if any(len(r.weight_update) for r in runs)
+    }
+    if mixing:
+        fig, axes = plt.subplots(len(mixing), 1, figsize=(7, 2.8 * len(mixing)), squeeze=False)
+        for ax, (label, runs) in zip(axes[:, 0], mixing.items(), strict=True):
+            runs = [r for r in runs if len(r.weight_update)]
+            targets = runs[0].targets
+            tcol = _colors(len(targets))
+            for j, t in enumerate(targets):
+                _plot_band(
+                    ax,
+                    [r.weight_steps() for r in runs],
+                    [r.weights[:, j] for r in runs],
+                    t,
+                    tcol[j],
+                )
+            ax.set_title(f"{label}: weights in force (K = {len(targets)})", fontsize=9)
+            ax.set_ylabel("weight")
+            _steps_axis(ax)
+            ax.legend(fontsize=6, ncol=4)
+        fig.tight_layout()
+        save(fig, "weights")
+
+    # max KL per update (Figure 25)
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for label, runs in groups.items():
+        n = max(r.n_updates for r in runs)
+        stack = np.full((len(runs), n), np.nan)
+        for i, r in enumerate(runs):
+            stack[i, : r.n_updates] = r.kl_max
+        x = np.arange(n)
+        ax.plot(x, np.nanmean(stack, 0), color=colors[label], lw=0.8, label=label)
+        if len(runs) > 1:
+            ax.fill_between(
+                x, np.nanmin(stack, 0), np.nanmax(stack, 0), color=colors[label], alpha=0.2, lw=0
+            )
+    ax.axhline(KL_THRESHOLD, color="red", ls="--", lw=1, label=f"target KL {KL_THRESHOLD}")
+    ax.set_xlabel("update")
+    ax.set_ylabel("max approx-KL per update")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    save(fig, "kl")
+
+    # TD-error variance (Figures 26, 27)
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for label, runs in groups.items():
+        _plot_band(ax, [r.env_steps for r in runs], [r.td_var for r in runs], label, colors[label])
+    ax.set_ylabel("TD-error variance (mean over agents)")
+    ax.set_yscale("log")
+    _steps_axis(ax)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    save(fig, "td_var")
+    return figs
+
+
+# ---- the report ------------------------------------------------------------------------------------
+def build_report(paths: list[Path], out: Path, *, title: str = "dagcraft experiments report",
+                 min_episodes: int = MIN_EPISODES) -> Path:  # fmt: skip
+    """Read the recordings, write ``report.md``, ``report.json`` and the PNGs under ``out``."""
+    out = Path(out)
+    runs = [load_run(d) for d in find_runs(list(paths))]
+    groups = group_runs(runs)
+    subtasks = list(dict.fromkeys(s for r in runs for s in r.subtasks))
+    tables = compute_tables(groups, min_episodes)
+    md = markdown_tables(tables, subtasks)
+    figs = draw_figures(groups, out, subtasks)
+    (out / "report.json").write_text(json.dumps(tables, indent=1))
+    run_rows = [[r["config"], r["seed"], str(r["updates"]), fmt_steps(r["env_steps"]),
+                 f"{r['wall_s']:.0f}", f"{r['recording_s']:.0f}", ", ".join(r["files"])]
+                for r in tables["runs"]]  # fmt: skip
+    captions = {
+        "completion": "Subtask completion rates (thesis Figures 19, 22, 23, 28, 30)",
+        "reward": "Mean episode return, environment reward only (Figures 21, 24)",
+        "weights": "Mixing Board weights in force after each update (Figure 20)",
+        "kl": f"Max approx-KL per update; dashed: the {KL_THRESHOLD} early-stop threshold (Figure 25)",
+        "td_var": "TD-error variance per update (Figures 26, 27)",
+    }
+    parts = [
+        f"# {title}",
+        "",
+        "Computed by `dagcraft report` from the MCAP recordings alone; one column per "
+        "configuration, mean over seeds with the (min–max) range when several seeds ran; "
+        "`[k/n seeds]` when only k of n seeds got there, `—` when none did within the budget.",
+        "",
+        "## Runs",
+        "",
+        md_table(
+            ["config", "seed", "updates", "env steps", "learner wall s", "recording s", "files"],
+            run_rows,
+        ),
+        "",
+        "## Table 8: first breakthrough (env step of the first update with completion > 0)",
+        "",
+        md["table8"],
+        "",
+        "## Table 9: KL, staleness, commander queries, TD error",
+        "",
+        md["table9"],
+        "",
+        "TD error: the learner's per-update mean TD error, averaged over agents. Commander "
+        "requests: env-level requests in the recorded inventory reports; backend calls: recorded "
+        "commander query logs (one per answered batch or weight query).",
+        "",
+        f"## Table 10: steps to 90% completion (after {min_episodes} finished episodes)",
+        "",
+        md["table10"],
+        "",
+        "## Figures",
+        "",
+    ]
+    for name, path in figs.items():
+        parts += [f"### {captions[name]}", "", f"![{name}]({path.name})", ""]
+    report = out / "report.md"
+    report.write_text("\n".join(parts))
+    return report

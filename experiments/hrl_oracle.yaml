@@ -1,0 +1,13 @@
+# HRL (the Meta-Controller, chapter 6) with the DAG oracle: the programmed commander and the
+# reference the four LLM columns of Tables 8 and 9 are compared with. Fixed budget, no early
+# stop, so every seed has the same number of updates for Table 9.
+name: hrl_oracle
+description: HRL Meta-Controller, DAG oracle commander
+thesis: Tables 8, 9 (reference for the four HRL columns); Figures 22-26
+base: configs/hrl_oracle.yaml
+overrides:
+  stop_at_gold_rate: null
+seeds: [0, 1, 2]
+run: in-process
+budget: 3000000
+needs: []

@@ -1,0 +1,19 @@
+# HRL Meta-Controller with an LLM commander: SmolLM2-135M-Instruct base (transformers, CPU), with counterfactual reflection on staleness.
+# Thesis: a SmolLM2 counterpart of the No-LoRA columns of Tables 8 and 9 (Figures 22-26). Budget: the thesis's 2,000 updates were
+# ~65.5M steps; the oracle reaches 90% Gold in ~2M here, so 10M leaves room for a slower commander.
+name: hrl_smollm2_base_refl
+description: HRL, SmolLM2-135M-Instruct base (transformers, CPU), with counterfactual reflection on staleness
+thesis: Tables 8, 9 (a SmolLM2 counterpart of the No-LoRA columns); Figures 22-26
+base: configs/hrl_oracle.yaml
+overrides:
+  stop_at_gold_rate: null
+  hrl:
+    reflection: true
+  commander:
+    backend: hf
+    model: SmolLM2-135M-Instruct
+    adapter: null
+seeds: [0, 1, 2]
+run: in-process
+budget: 10000000
+needs: [llm-backend]

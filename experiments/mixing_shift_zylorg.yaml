@@ -1,0 +1,14 @@
+# Semantic shift (thesis 7.4.3): at update 500 (8.2M steps at 128x128 per update) the Workbench
+# is renamed "Zylorg" in the commander's prompt space only; nothing in the world changes.
+# scripted weights commander (it ignores names, so a control run).
+name: mixing_shift_zylorg
+description: Mixing Board, Workbench -> Zylorg at update 500, scripted weights commander (it ignores names, so a control run)
+thesis: Figures 30, 31 (Zylorg run)
+base: configs/mixing_shift_zylorg.yaml
+overrides:
+  commander:
+    backend: scripted
+seeds: [0]
+run: in-process
+budget: 10000000
+needs: []

@@ -1,0 +1,18 @@
+# Overhead (thesis 7.4.2): the same fixed budget of 128 updates (128 x 128 x 128 = 2,097,152 env
+# steps) with every service a process over Zenoh; compare the recorded wall time (TrainingStats.wall_s
+# and the recording's time range). Commander: a cloud-style OpenAI-compatible endpoint.
+name: overhead_openai
+description: Overhead, HRL 128 updates as services, a cloud-style OpenAI-compatible endpoint
+thesis: 7.4.2 (8.30 h programmed, 12.27 h cloud API, 7.78 h local Qwen)
+base: configs/hrl_oracle.yaml
+overrides:
+  stop_at_gold_rate: null
+  commander:
+    backend: openai
+    model: gemini-2.5-flash-lite
+    base_url: http://127.0.0.1:8000/v1
+    api_key_env: OPENAI_API_KEY
+seeds: [0]
+run: services
+budget: 2097152
+needs: [openai-endpoint]
