@@ -46,20 +46,39 @@ def members(cfg: ServiceConfig) -> list[Member]:
         common += ["--total-steps", str(cfg.total_steps)]
     if cfg.learner_threads is not None:
         common += ["--learner-threads", str(cfg.learner_threads)]
+    common += ["--metrics-host", cfg.metrics_host]
+    monitor = [*common, *_port_arg("--dashboard-port", cfg.dashboard_port)]
+    learner = common + (["--resume"] if cfg.resume else [])
+    if cfg.tensorboard:
+        learner += ["--tensorboard", cfg.tensorboard]
     out = [
-        Member("monitor", "dagcraft.services.monitor.service", common),
+        Member("monitor", "dagcraft.services.monitor.service", monitor),
         Member("commander", "dagcraft.services.commander.service", common),
-        Member(
-            "learner",
-            "dagcraft.services.learner.service",
-            common + (["--resume"] if cfg.resume else []),
-        ),
+        Member("learner", "dagcraft.services.learner.service", learner),
     ]
     for w in range(cfg.sim_workers):
         out.append(
             Member(f"sim-{w}", "dagcraft.services.sim.service", [*common, "--worker", str(w)])
         )
+    for m in out:
+        m.args = m.args + _port_arg("--metrics-port", metrics_port(cfg.metrics_port, m.name))
     return out
+
+
+def metrics_port(configured: int | None, name: str) -> int | None:
+    """A service's /metrics port when the launcher is given one port for the whole run: a
+    positive port is the first of a block (monitor P, commander P+1, learner P+2, sim-i P+3+i);
+    None (each service's default), 0 (free ports) and negative (off) pass through."""
+    if configured is None or configured <= 0:
+        return configured
+    offset = {"monitor": 0, "commander": 1, "learner": 2}
+    if name in offset:
+        return configured + offset[name]
+    return configured + 3 + int(name.removeprefix("sim-"))
+
+
+def _port_arg(flag: str, port: int | None) -> list[str]:
+    return [] if port is None else [flag, str(port)]
 
 
 class HeartbeatWatch:
@@ -217,6 +236,13 @@ def run_in_process(cfg: ServiceConfig, *, timeout_s: float = 120.0, commander_ba
 
     with ExitStack() as stack:
         cfg = _with_router(stack, cfg, None)
+        # threads of one process, often several runs on one machine (tests): free metrics ports
+        # unless told otherwise, and no dashboard unless asked for (metrics.endpoints() lists them)
+        cfg = dataclasses.replace(
+            cfg,
+            metrics_port=0 if cfg.metrics_port is None else cfg.metrics_port,
+            dashboard_port=-1 if cfg.dashboard_port is None else cfg.dashboard_port,
+        )
         bus = stack.enter_context(Bus.connect(cfg.connect, mode="client", name="launcher"))
         watch = HeartbeatWatch(bus, cfg.run_id)
         stack.callback(watch.close)
@@ -248,6 +274,10 @@ def run_in_process(cfg: ServiceConfig, *, timeout_s: float = 120.0, commander_ba
         plan += [
             (f"sim-{w}", sim_svc.main, dataclasses.replace(cfg, worker=w))
             for w in range(cfg.sim_workers)
+        ]
+        plan = [
+            (name, fn, dataclasses.replace(c, metrics_port=metrics_port(c.metrics_port, name)))
+            for name, fn, c in plan
         ]
         try:
             for name, fn, c in plan:

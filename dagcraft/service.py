@@ -17,11 +17,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from dagcraft import topics
+from dagcraft import metrics, topics
 from dagcraft.bus import Bus
 from dagcraft.codec import header
 from dagcraft.proto import pb
 from dagcraft.services.learner.config import TrainConfig, load_config
+from dagcraft.world import load_world
 
 log = logging.getLogger("dagcraft.service")
 
@@ -54,6 +55,15 @@ class ServiceConfig:
     """Override the config's env-step budget."""
     learner_threads: int | None = None
     """Learner torch threads; default: the cores left after one per sim worker (at least 1)."""
+    metrics_host: str = "127.0.0.1"
+    """Address the /metrics server (and the monitor's dashboard) binds; 0.0.0.0 in containers."""
+    metrics_port: int | None = None
+    """Prometheus /metrics port: None = the service's default (monitor 9100, commander 9101,
+    learner 9102, sim 9103 + worker), 0 = a free port, negative = no metrics server."""
+    dashboard_port: int | None = None
+    """Monitor: the dashboard's port: None = 9180, 0 = a free port, negative = no dashboard."""
+    tensorboard: str | None = None
+    """Learner: also write the training statistics as TensorBoard event files to this folder."""
 
     def train_config(self) -> TrainConfig:
         cfg = load_config(self.config)
@@ -105,11 +115,27 @@ class ServiceContext:
         self.policy_version = 0
         self.queue_depth = 0
         self.detail = ""
+        self.metrics = metrics.ServiceMetrics(
+            name, run_id=cfg.run_id, counters=lambda: self.counters, bus_stats=self.bus.stats,
+            option_names=lambda: [o.name for o in load_world(cfg.train_config().world).options],
+        )  # fmt: skip
+        self._serve_metrics()
         self._hb = threading.Thread(
             target=self._heartbeat_loop, name=f"{name}-heartbeat", daemon=True
         )
         self.control_handlers: list = []  # callables(msg) for commands other than STOP
         self._control = self.bus.subscribe(topics.CONTROL.key(cfg.run_id), self._on_control)
+
+    def _serve_metrics(self) -> None:
+        """Start /metrics; a port that cannot be bound costs the metrics, not the service."""
+        port = metrics.resolve_port(self.name, self.cfg.metrics_port)
+        if port is None:
+            return
+        try:
+            self.metrics.serve(self.cfg.metrics_host, port)
+        except OSError as exc:
+            log.error("%s: no metrics server on %s:%d: %s", self.name, self.cfg.metrics_host,
+                      port, exc)  # fmt: skip
 
     def ready(self) -> None:
         """Start heartbeating: the first heartbeat tells the launcher this service's
@@ -122,8 +148,9 @@ class ServiceContext:
 
     def publish(self, topic: topics.Topic, msg, **parts) -> None:
         msg.header.CopyFrom(header(self.cfg.run_id, self.name))
-        self.bus.publish(self.key(topic, **parts), msg)
+        nbytes = self.bus.publish(self.key(topic, **parts), msg)
         self.count(f"published_{topic.name}")
+        self.metrics.observe(topic, msg, nbytes)
 
     def count(self, what: str, n: int = 1) -> None:
         self.counters[what] = self.counters.get(what, 0) + n
@@ -181,6 +208,7 @@ class ServiceContext:
         if self._hb.is_alive():
             self._hb.join(timeout=2.0)
         self._control.close()
+        self.metrics.close()
         if self._own_bus:
             self.bus.close()
 

@@ -3,7 +3,8 @@
 Every sample on ``dagcraft/<run>/**`` is written as it arrived (payload bytes untouched, the
 Zenoh encoding's schema naming the protobuf type) to ``runs/<run>/segment-NNN.mcap``; a
 restarted monitor opens the next segment. Heartbeats are tracked so a silent service is
-reported. (Prometheus metrics and the dashboard come with the monitor issue.)
+reported. Every sample also feeds the live dashboard (:mod:`.dashboard`, on 127.0.0.1:9180 by
+default; ``--dashboard-port -1``: none); the recording's size is one of its Prometheus metrics.
 """
 
 from __future__ import annotations
@@ -33,8 +34,29 @@ class MonitorService:
         self.rejected = 0
         self._last_sample = time.monotonic()
         self._lock = threading.Lock()
+        self.dashboard = self._start_dashboard()
         self._sub = ctx.bus.subscribe_raw(topics.everything(cfg.run_id), self._on_sample)
         log.info("recording %s to %s", topics.everything(cfg.run_id), self.recorder.path)
+
+    def _start_dashboard(self):
+        """The dashboard server, or None when it is off or its port is taken (the recording
+        matters more than the page)."""
+        port = self.cfg.dashboard_port
+        if port is not None and port < 0:
+            return None
+        from dagcraft.services.monitor import dashboard
+        from dagcraft.world import load_world
+
+        tc = self.cfg.train_config()
+        state = dashboard.DashboardState(load_world(tc.world), run_id=self.cfg.run_id,
+                                         kl_target=tc.ppo.target_kl)  # fmt: skip
+        try:
+            return dashboard.DashboardServer(
+                state, self.cfg.metrics_host, dashboard.DEFAULT_PORT if port is None else port
+            ).start()
+        except OSError as exc:
+            log.error("no dashboard (port %s): %s", port, exc)
+            return None
 
     def _on_sample(self, key: str, payload: bytes, schema: str, stamp_ns: int) -> None:
         self._last_sample = time.monotonic()
@@ -57,6 +79,8 @@ class MonitorService:
             self.ctx.count("rejected_record")
             log.warning("not recorded (%s): %s", key, exc)
             return
+        if self.dashboard is not None:
+            self.dashboard.state.ingest(key, schema, payload, stamp_ns)
         if schema == "dagcraft.v1.Heartbeat":
             try:
                 hb = pb.Heartbeat.FromString(payload)
@@ -96,6 +120,8 @@ class MonitorService:
         while time.monotonic() < deadline and time.monotonic() - self._last_sample < quiet_s:
             time.sleep(0.05)
         self._sub.close()
+        if self.dashboard is not None:
+            self.dashboard.close()
         self.recorder.close()
         log.info("recording closed: %s", self.recorder.path)
 
