@@ -24,7 +24,8 @@ Every service (sim, learner, commander, monitor, recorder) talks to the others t
   sample that cannot be trusted is *rejected*: it never reaches the callback, it is counted in
   :attr:`Bus.rejected` by reason and logged once per (key, reason). Reasons:
 
-  ``oversized``     payload longer than ``max_payload_bytes`` (default 64 MiB)
+  ``oversized``     payload longer than ``max_payload_bytes`` (default 64 MiB, or
+                    ``$DAGCRAFT_MAX_PAYLOAD_BYTES``)
   ``encoding``      an encoding other than ``application/protobuf`` (or the bare default)
   ``unknown_type``  a schema name that is no ``dagcraft.v1`` message (version skew?), or no
                     schema on a key of no topic
@@ -64,6 +65,7 @@ import copy
 import ipaddress
 import json
 import logging
+import os
 import re
 import socket
 import threading
@@ -82,6 +84,7 @@ from dagcraft.topics import Topic, topic_of
 __all__ = [
     "DEFAULT_HOST",
     "DEFAULT_MAX_PAYLOAD_BYTES",
+    "MAX_PAYLOAD_ENV",
     "REJECT_REASONS",
     "Bus",
     "BusClosedError",
@@ -93,8 +96,10 @@ __all__ = [
     "encoding_for",
     "endpoint",
     "free_port",
+    "max_payload_from_env",
     "qos_for",
     "wait_for",
+    "warn_once",
     "zenoh_config",
 ]
 
@@ -104,6 +109,9 @@ logger = logging.getLogger(__name__)
 DEFAULT_HOST = "127.0.0.1"
 #: Largest payload a subscriber accepts (and a publisher sends) unless configured otherwise.
 DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
+#: Environment variable overriding :data:`DEFAULT_MAX_PAYLOAD_BYTES` for every bus of a process
+#: (the launcher's children inherit it), so a deployment can lower the limit without a flag.
+MAX_PAYLOAD_ENV = "DAGCRAFT_MAX_PAYLOAD_BYTES"
 #: Why a received sample may be rejected (the keys of :attr:`Bus.rejected`).
 REJECT_REASONS = (
     "oversized",
@@ -125,6 +133,42 @@ _TOPIC_CACHE_LIMIT = 10_000
 
 MessageCallback = Callable[[str, Any], object]
 RawCallback = Callable[[str, bytes, str, int], object]
+
+
+def max_payload_from_env() -> int:
+    """The payload limit of a bus built without one: ``$DAGCRAFT_MAX_PAYLOAD_BYTES`` or the
+    default (64 MiB). A malformed value is an error at start, not a silently open limit."""
+    text = os.environ.get(MAX_PAYLOAD_ENV, "").strip()
+    if not text:
+        return DEFAULT_MAX_PAYLOAD_BYTES
+    try:
+        value = int(text)
+    except ValueError:
+        raise ValueError(f"{MAX_PAYLOAD_ENV}={text!r} is not a number of bytes") from None
+    if value <= 0:
+        raise ValueError(f"{MAX_PAYLOAD_ENV}={value} must be positive")
+    return value
+
+
+_warned: set[tuple[str, ...]] = set()
+_warned_lock = threading.Lock()
+
+
+def warn_once(log: logging.Logger, kind: tuple[str, ...], message: str, *args: object) -> bool:
+    """Log ``message`` at WARNING the first time ``kind`` is seen in this process; later ones
+    are silent (the caller counts them). Returns whether it logged.
+
+    Why: a service that logs every rejected message lets a flood of bad input fill the disk
+    and bury the one line that says what is wrong; a counter says how many, the log says what.
+    ``kind`` is e.g. ``("learner", key, "rollout")``; at most 10,000 kinds are remembered.
+    """
+    with _warned_lock:
+        if kind in _warned:
+            return False
+        if len(_warned) < _LOG_ONCE_LIMIT:
+            _warned.add(kind)
+    log.warning(message + " (logged once; later ones are only counted)", *args)
+    return True
 
 
 class BusClosedError(RuntimeError):
@@ -544,11 +588,13 @@ class Bus:
         self,
         config: zenoh.Config,
         *,
-        max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES,
+        max_payload_bytes: int | None = None,
         name: str = "bus",
     ) -> None:
         if not isinstance(config, zenoh.Config):
             raise TypeError("Bus needs a zenoh.Config built by dagcraft.bus.zenoh_config()")
+        if max_payload_bytes is None:
+            max_payload_bytes = max_payload_from_env()
         if max_payload_bytes <= 0:
             raise ValueError("max_payload_bytes must be positive")
         self.name = name
@@ -577,7 +623,7 @@ class Bus:
         *,
         timeout_s: float = 5.0,
         listen: Iterable[str | int] | None = None,
-        max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES,
+        max_payload_bytes: int | None = None,
         extra: Mapping[str, Any] | None = None,
         name: str | None = None,
     ) -> Bus:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import secrets
 import signal
 import subprocess
 import sys
@@ -21,7 +22,7 @@ from dataclasses import dataclass
 from dagcraft import topics
 from dagcraft.bus import Bus, Router
 from dagcraft.proto import pb
-from dagcraft.service import ServiceConfig
+from dagcraft.service import TOKEN_ENV, ServiceConfig, control_token
 
 log = logging.getLogger("dagcraft.launch")
 
@@ -108,6 +109,13 @@ class HeartbeatWatch:
         self._sub.close()
 
 
+def with_token(cfg: ServiceConfig) -> ServiceConfig:
+    """``cfg`` with the run's control token set: the configured one (``--token`` /
+    ``$DAGCRAFT_TOKEN``) or, when none is, a fresh random one for this run only (so a Control
+    from outside the run is refused even when nobody set a token)."""
+    return dataclasses.replace(cfg, token=control_token(cfg) or secrets.token_urlsafe(24))
+
+
 def _with_router(stack: ExitStack, cfg: ServiceConfig, connect: str | None) -> ServiceConfig:
     if connect:
         return dataclasses.replace(cfg, connect=connect)
@@ -122,11 +130,12 @@ def up(cfg: ServiceConfig, *, connect: str | None = None, ready_timeout_s: float
     """Run every service as an OS process until the learner finishes (exit 0), one dies
     unexpectedly (exit 1, after stopping the rest) or Ctrl-C (exit 130)."""
     with ExitStack() as stack:
-        cfg = _with_router(stack, cfg, connect)
+        cfg = _with_router(stack, with_token(cfg), connect)
         bus = stack.enter_context(Bus.connect(cfg.connect, mode="client", name="launcher"))
         watch = HeartbeatWatch(bus, cfg.run_id)
         stack.callback(watch.close)
         procs: dict[str, subprocess.Popen] = {}
+        token = cfg.token or ""
         stopping = threading.Event()
 
         def on_signal(*_):
@@ -139,7 +148,7 @@ def up(cfg: ServiceConfig, *, connect: str | None = None, ready_timeout_s: float
             # the monitor first, so the recording holds every message; then the rest at once
             for batch in (plan[:1], plan[1:]):
                 for m in batch:
-                    procs[m.name] = _spawn(m)
+                    procs[m.name] = _spawn(m, token)
                 for m in batch:
                     if not watch.wait(
                         m.name, ready_timeout_s, alive=lambda m=m: procs[m.name].poll() is None
@@ -161,7 +170,7 @@ def up(cfg: ServiceConfig, *, connect: str | None = None, ready_timeout_s: float
                         return 0  # it stopped on the learner's STOP
                     if restart == "on-failure" and rc != 0:
                         log.warning("%s exited with %s; restarting it", m.name, rc)
-                        procs[m.name] = _spawn(m)
+                        procs[m.name] = _spawn(m, token)
                         continue
                     log.error("%s exited unexpectedly (exit code %s); stopping the run", m.name, rc)
                     return 1
@@ -179,8 +188,9 @@ def _wait_exit(proc: subprocess.Popen, timeout_s: float) -> int | None:
         return None
 
 
-def _spawn(m: Member) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+def _spawn(m: Member, token: str) -> subprocess.Popen:
+    # the token travels by environment, never on the command line (visible in ps)
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **{TOKEN_ENV: token})
     proc = subprocess.Popen(
         [sys.executable, "-m", m.module, *m.args],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True,
@@ -235,7 +245,7 @@ def run_in_process(cfg: ServiceConfig, *, timeout_s: float = 120.0, commander_ba
     from dagcraft.services.sim import service as sim_svc
 
     with ExitStack() as stack:
-        cfg = _with_router(stack, cfg, None)
+        cfg = _with_router(stack, with_token(cfg), None)
         # threads of one process, often several runs on one machine (tests): free metrics ports
         # unless told otherwise, and no dashboard unless asked for (metrics.endpoints() lists them)
         cfg = dataclasses.replace(

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hmac
 import logging
 import os
 import signal
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dagcraft import metrics, topics
-from dagcraft.bus import Bus
+from dagcraft.bus import Bus, warn_once
 from dagcraft.codec import header
 from dagcraft.proto import pb
 from dagcraft.services.learner.config import TrainConfig, load_config
@@ -51,6 +52,9 @@ class ServiceConfig:
     """Sim: how many policy versions a rollout may lag behind (0: strictly on-policy)."""
     commander_timeout_s: float = 30.0
     """Sim: an env waits at most this long for an assignment, then keeps its options (fallback)."""
+    token: str | None = None
+    """Shared control token (Control.token); default ``$DAGCRAFT_TOKEN``. Prefer the
+    environment: a command-line flag is visible to every user in ``ps``."""
     total_steps: int | None = None
     """Override the config's env-step budget."""
     learner_threads: int | None = None
@@ -156,6 +160,15 @@ class ServiceContext:
         self.counters[what] = self.counters.get(what, 0) + n
 
     def _on_control(self, key: str, msg: pb.Control) -> None:
+        # Authenticate first: a Control without the run's token is refused and counted, never
+        # obeyed (whatever it targets). Constant-time compare; the token is never logged.
+        if not hmac.compare_digest(msg.token.encode(), control_token(self.cfg).encode()):
+            self.count("control_refused")
+            warn_once(log, (self.name, key, "control_refused"),
+                      "%s: refused a Control (command %s from %r) without the run's token",
+                      self.name, pb.Control.Command.Name(msg.command) if msg.command in
+                      pb.Control.Command.values() else msg.command, msg.header.sender)  # fmt: skip
+            return
         if msg.target and msg.target != self.name and not self.name.startswith(msg.target):
             return
         if (
@@ -244,12 +257,30 @@ def service_entry(name: str, main, doc: str | None) -> None:
     raise SystemExit(main(parse_service_args(doc)))
 
 
+TOKEN_ENV = "DAGCRAFT_TOKEN"
+
+
+def control_token(cfg: ServiceConfig | None = None) -> str:
+    """The run's shared control token: ``cfg.token``, else ``$DAGCRAFT_TOKEN``, else ``""``.
+
+    ``""`` (nothing configured) means control is unauthenticated: only a Control with an empty
+    token is obeyed. ``dagcraft up`` and ``run_in_process`` always configure one (a random
+    token per run, see docs/decisions.md), so that only happens to hand-started services.
+    """
+    if cfg is not None and cfg.token:
+        return cfg.token
+    return os.environ.get(TOKEN_ENV, "")
+
+
 def send_control(
-    bus: Bus, run_id: str, command: int, *, reason: str = "", target: str = ""
-) -> None:
+    bus: Bus, run_id: str, command: int, *, reason: str = "", target: str = "",
+    token: str | None = None, aliases: dict[str, str] | None = None,
+) -> None:  # fmt: skip
+    """Publish a Control carrying the run's token (``token``, default :func:`control_token`)."""
     msg = pb.Control(
-        header=header(run_id, "launcher"), command=command, reason=reason, target=target
-    )
+        header=header(run_id, "launcher"), command=command, reason=reason, target=target,
+        token=control_token() if token is None else token, aliases=aliases or {},
+    )  # fmt: skip
     bus.publish(topics.CONTROL.key(run_id), msg)
 
 

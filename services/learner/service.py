@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from dagcraft import codec, topics
+from dagcraft.bus import warn_once
 from dagcraft.proto import pb
 from dagcraft.service import ServiceConfig, ServiceContext, run_service, service_entry
 from dagcraft.services.learner.mappo import MAPPOLearner
@@ -88,7 +89,7 @@ class LearnerService:
             ro = codec.rollout_from_msg(msg, self.spec)
         except ValueError as exc:
             self.ctx.count("rejected_rollouts")
-            log.warning("rejected rollout on %s: %s", key, exc)
+            warn_once(log, ("learner", key, "rollout"), "rejected rollout on %s: %s", key, exc)
             return
         with self.cond:
             self.inbox[msg.worker].append(ro)
@@ -164,11 +165,10 @@ class LearnerService:
             log.info(
                 "training finished: %d env steps, %d updates", self.env_steps, self.learner.updates
             )
-            from dagcraft.service import send_control
+            from dagcraft.service import control_token, send_control
 
-            send_control(
-                ctx.bus, self.cfg.run_id, pb.Control.COMMAND_STOP, reason="training finished"
-            )
+            send_control(ctx.bus, self.cfg.run_id, pb.Control.COMMAND_STOP,
+                         reason="training finished", token=control_token(self.cfg))  # fmt: skip
 
 
 def main(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:

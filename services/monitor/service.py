@@ -14,6 +14,7 @@ import threading
 import time
 
 from dagcraft import topics
+from dagcraft.bus import warn_once
 from dagcraft.proto import MESSAGE_TYPES, pb
 from dagcraft.service import ServiceConfig, ServiceContext, run_service, service_entry
 from dagcraft.services.monitor.recorder import SegmentedRecorder
@@ -77,7 +78,7 @@ class MonitorService:
             )
         except (ValueError, RuntimeError) as exc:
             self.ctx.count("rejected_record")
-            log.warning("not recorded (%s): %s", key, exc)
+            warn_once(log, ("monitor", key, "record"), "not recorded (%s): %s", key, exc)
             return
         if self.dashboard is not None:
             self.dashboard.state.ingest(key, schema, payload, stamp_ns)

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from dagcraft import codec, topics
+from dagcraft.bus import warn_once
 from dagcraft.proto import pb
 from dagcraft.service import ServiceConfig, ServiceContext, run_service, service_entry
 from dagcraft.services.sim.options import Requests
@@ -60,7 +61,7 @@ class SimService:
             weights = codec.policy_from_msg(msg, self.worker.actor.state_dict())
         except ValueError as exc:
             self.ctx.count("rejected_policy")
-            log.warning("rejected policy weights: %s", exc)
+            warn_once(log, (self.ctx.name, key, "policy"), "rejected policy weights: %s", exc)
             return
         with self._policy_lock:
             if self._policy is None or msg.version > self._policy[0]:
@@ -72,7 +73,7 @@ class SimService:
             env_ids, request_ids, options = codec.assignment_from_msg(msg, self.spec)
         except ValueError as exc:
             self.ctx.count("rejected_assignment")
-            log.warning("rejected assignment: %s", exc)
+            warn_once(log, (self.ctx.name, key, "assignment"), "rejected assignment: %s", exc)
             return
         local = env_ids - self.env_offset
         ok = (local >= 0) & (local < self.num_envs)
@@ -88,7 +89,9 @@ class SimService:
             or not 0.0 <= msg.shaping_lambda <= 1.0
         ):
             self.ctx.count("rejected_weights")
-            log.warning(
+            warn_once(
+                log,
+                (self.ctx.name, key, "weights"),
                 "rejected weight vector: %d weights (want %d), lambda %s",
                 len(w),
                 n,
