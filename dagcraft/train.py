@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dagcraft.services.commander.core import Commander, make_backend
+from dagcraft.services.commander.core import Commander, make_backend, make_weights_asker
 from dagcraft.services.learner.config import TrainConfig
 from dagcraft.services.learner.mappo import MAPPOLearner
 from dagcraft.services.learner.progress import EpisodeTracker, finish_stats
@@ -107,6 +107,9 @@ class Trainer:
             llm_queries=self.worker.controller.counters["queries"],
             staleness_resets=self.worker.controller.counters["stale"],
         )
+        llm = getattr(self.commander.backend, "counters", None) if self.commander else None
+        if llm is not None:  # an LLM commander: backend calls, not env requests
+            stats["commander"] = dict(llm)
         self.history.append(stats)
         return stats
 
@@ -120,13 +123,15 @@ def build_trainer(cfg: TrainConfig, spec: WorldSpec | None = None) -> Trainer:
     worker = SimWorker(spec, cfg, actor=learner.actor)  # in process: acts with the learner's actor
     commander = None
     if cfg.mode == "hrl" and cfg.commander.backend != "none":
-        commander = Commander(spec, make_backend(cfg.commander.backend, spec))
+        commander = Commander(spec, make_backend(cfg.commander.backend, spec, cfg))
         worker.answer = _direct_answer(commander)
     board = None
     if cfg.mode == "mixing":
         from dagcraft.services.commander.mixing import MixingBoard
 
-        board = MixingBoard(spec, cfg.mixing, scripted=cfg.commander.backend == "scripted")
+        asker = make_weights_asker(cfg)  # an LLM answers the weight queries, or None
+        board = MixingBoard(spec, cfg.mixing, ask=asker,
+                            scripted=cfg.commander.backend == "scripted")  # fmt: skip
         try:
             board.schedule_shift(cfg.shift.at_update, cfg.shift.aliases)
         except ValueError as exc:  # a typo fails now, not 500 updates into the run
@@ -213,6 +218,9 @@ def train(
         if bar is not None:
             bar.close()
     trainer.save()
+    close = getattr(trainer.commander.backend, "close", None) if trainer.commander else None
+    if close is not None:  # an LLM backend persists its cache
+        close()
     return trainer
 
 

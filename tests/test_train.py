@@ -168,8 +168,8 @@ def test_resume_without_a_checkpoint_fails(tmp_path):
     [
         ("name: x\nmode: hrl\nnum_env: 8\n", 3, "num_env"),
         ("name: x\nppo:\n  lr: 0.001\n  learning_rate: 0.1\n", 4, "ppo.learning_rate"),
-        ("hrl:\n  stale_steps: 10\ncommander:\n  backend: oracle\n  model: big\n", 5,
-         "commander.model"),
+        ("hrl:\n  stale_steps: 10\ncommander:\n  backend: oracle\n  modle: big\n", 5,
+         "commander.modle"),
     ],
 )  # fmt: skip
 def test_unknown_config_key_names_the_line_and_key(tmp_path, text, line, key):

@@ -7,6 +7,7 @@ decision. Plain Python: the commander service (and the in-process trainer) call 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -118,9 +119,27 @@ class Commander:
         return Answer(np.asarray(env_ids), np.asarray(request_ids), out, src, len(states))
 
 
-def make_backend(name: str, spec: WorldSpec) -> Backend:
+def make_backend(name: str, spec: WorldSpec, cfg=None) -> Backend:
+    """The option backend ``name``; LLM backends (hf, ollama, openai) take their settings from
+    the ``TrainConfig`` ``cfg``."""
     if name == "oracle":
         return OracleBackend(spec)
     if name == "fake":
         return FakeBackend(spec)
+    if name in ("hf", "ollama", "openai"):
+        from dagcraft.services.commander import llm
+        from dagcraft.services.learner.config import TrainConfig
+
+        cfg = cfg or TrainConfig()
+        client = llm.client_from_config(dataclasses.replace(cfg.commander, backend=name))
+        return llm.LLMBackend(spec, client, llm.settings_from_config(cfg))
     raise ValueError(f"unknown commander backend {name!r}")
+
+
+def make_weights_asker(cfg):
+    """The Mixing Board's ``ask`` for an LLM commander config (None for scripted/none)."""
+    if cfg.commander.backend not in ("hf", "ollama", "openai"):
+        return None
+    from dagcraft.services.commander import llm
+
+    return llm.WeightsAsker(llm.client_from_config(cfg.commander), cfg.commander.timeout_s)

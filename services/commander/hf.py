@@ -183,8 +183,8 @@ class ConstrainedDecoder:
         texts = [tokenizer.convert_tokens_to_string([t]) if t is not None else "" for t in vocab]
         eos = {i for i in (tokenizer.eos_token_id, tokenizer.pad_token_id) if i is not None}
         special = set(tokenizer.all_special_ids) | eos
-        # free text: any token without a quote, backslash or newline
-        self.text_ok = [i for i, s in enumerate(texts) if s and i not in special and not set(s) & set('"\\\n{}')]  # fmt: skip
+        # free text: tokens that cannot end or break a JSON string
+        self.text_ok = [i for i, s in enumerate(texts) if _free_text_ok(s) and i not in special]
         num = re.compile(r"^ ?-?[0-9.]*$")
         self.number_ok = [i for i, s in enumerate(texts) if s and i not in special and num.match(s) and s.strip()]  # fmt: skip
         self.texts = texts
@@ -209,7 +209,6 @@ class ConstrainedDecoder:
                 self._pending += self.tok.encode(piece, add_special_tokens=False)
             elif seg.kind == "text":
                 piece = self._free(self.text_ok, self._quote, seg.max_tokens)
-                self._pending += self._quote  # the string's closing quote, fed once
             elif seg.kind == "number":
                 piece = self._free(self.number_ok, self._number_end, seg.max_tokens).strip()
                 if not _is_number(piece):
@@ -271,6 +270,11 @@ class ConstrainedDecoder:
                 out.append(t)
                 self._pending.append(t)
         return self.tok.decode(out)
+
+
+def _free_text_ok(s: str) -> bool:
+    """A token allowed inside the free-text string: no quote, backslash, brace, control char."""
+    return bool(s) and not any(c in '"\\{}' or ord(c) < 0x20 for c in s)
 
 
 def _is_number(s: str) -> bool:

@@ -18,7 +18,7 @@ import numpy as np
 from dagcraft import codec, topics
 from dagcraft.proto import pb
 from dagcraft.service import ServiceConfig, ServiceContext, run_service, service_entry
-from dagcraft.services.commander.core import Commander, make_backend
+from dagcraft.services.commander.core import Commander, make_backend, make_weights_asker
 from dagcraft.world import load_world
 
 log = logging.getLogger("dagcraft.commander")
@@ -30,8 +30,10 @@ class CommanderService:
         tc = cfg.train_config()
         self.spec = load_world(tc.world)
         # the option backend (HRL); a Mixing Board run answers no option requests
-        name = tc.commander.backend if tc.commander.backend in ("oracle", "fake") else "oracle"
-        self.commander = Commander(self.spec, backend or make_backend(name, self.spec))
+        name = tc.commander.backend
+        if tc.mode != "hrl" or name in ("scripted", "none"):
+            name = "oracle"
+        self.commander = Commander(self.spec, backend or make_backend(name, self.spec, tc))
         self.reports: queue.Queue = queue.Queue(maxsize=10_000)
         # a backend that answers in microseconds (the oracle) answers in the bus callback;
         # slow ones (LLMs) go through the queue to the worker thread
@@ -43,19 +45,27 @@ class CommanderService:
             from dagcraft.services.commander.mixing import MixingBoard
 
             self.board = MixingBoard(
-                self.spec, tc.mixing, scripted=tc.commander.backend == "scripted"
-            )
+                self.spec, tc.mixing, ask=make_weights_asker(tc),
+                scripted=tc.commander.backend == "scripted",
+            )  # fmt: skip
             ctx.bus.subscribe(ctx.key(topics.STATS), self._on_stats)
-            ctx.control_handlers.append(self._on_control)
+        ctx.control_handlers.append(self._on_control)
         ctx.bus.subscribe(topics.INVENTORY.subscription(cfg.run_id), self._on_report)
 
     def _on_control(self, msg: pb.Control) -> None:
-        """ALIAS: rename targets in the prompt space now (semantic shift by message)."""
+        """ALIAS: rename targets in the prompt space now (semantic shift by message): the Mixing
+        Board's weight keys, or the display names in an LLM's option prompts."""
         if msg.command != pb.Control.COMMAND_ALIAS:
             return
         for target, display in msg.aliases.items():
             try:
-                self.board.set_alias(target, display)
+                if target not in self.spec.display_names:
+                    raise ValueError(f"no target {target!r} in world {self.spec.name!r}")
+                if self.board is not None:
+                    self.board.set_alias(target, display)
+                set_alias = getattr(self.commander.backend, "set_alias", None)
+                if set_alias is not None:
+                    set_alias(target, display)
             except ValueError as exc:
                 self.ctx.count("rejected_aliases")
                 log.warning("alias %s -> %s refused: %s", target, display, exc)
@@ -123,16 +133,21 @@ class CommanderService:
             r["env_ids"], r["request_ids"], r["bits"], r["options"], r["triggers"], r["ages"]
         )
         latency = time.perf_counter() - t0
+        first_id = int(r["request_ids"][0]) if len(r["request_ids"]) else 0
         msg = codec.assignment_to_msg(ans, self.spec, run_id=self.cfg.run_id, sender=self.ctx.name,
                                       latency_s=latency, reasoning=self.commander.backend.name)  # fmt: skip
         self.ctx.publish(topics.ASSIGNMENT, msg, worker=worker)
-        plan = {self.spec.options[int(o)].name for row in ans.options for o in row}
-        log_msg = pb.CommanderQueryLog(
-            request_id=int(r["request_ids"][0]) if len(r["request_ids"]) else 0,
-            kind=pb.CommanderQueryLog.KIND_ASSIGNMENT, backend=self.commander.backend.name,
-            parsed_json=json.dumps(sorted(plan)), latency_s=latency, n_envs_served=len(ans.env_ids),
-        )  # fmt: skip
-        self.ctx.publish(topics.QUERY_LOG, log_msg)
+        drain = getattr(self.commander.backend, "drain_records", None)
+        if drain is not None:  # an LLM: one log entry per backend call, cache hit or fallback
+            for rec in drain():
+                self.ctx.publish(topics.QUERY_LOG, query_log_msg(rec, request_id=first_id))
+        else:
+            plan = {self.spec.options[int(o)].name for row in ans.options for o in row}
+            self.ctx.publish(topics.QUERY_LOG, pb.CommanderQueryLog(
+                request_id=first_id, kind=pb.CommanderQueryLog.KIND_ASSIGNMENT,
+                backend=self.commander.backend.name, parsed_json=json.dumps(sorted(plan)),
+                latency_s=latency, n_envs_served=len(ans.env_ids), n_states=ans.n_states,
+            ))  # fmt: skip
         self.ctx.count("assignments", len(ans.env_ids))
         self.ctx.count("states_asked", ans.n_states)
 
@@ -148,6 +163,31 @@ class CommanderService:
             except Exception:  # a backend bug must not take the commander down
                 self.ctx.count("errors")
                 log.exception("failed to answer a report from worker %d", worker)
+
+    def close(self) -> None:
+        """Persist the LLM cache (when configured) and close the backend's client."""
+        close = getattr(self.commander.backend, "close", None)
+        if close is not None:
+            close()
+        if self.board is not None:
+            self.board.close()
+
+
+_KINDS = {
+    "assignment": pb.CommanderQueryLog.KIND_ASSIGNMENT,
+    "repair": pb.CommanderQueryLog.KIND_REPAIR,
+    "weights": pb.CommanderQueryLog.KIND_WEIGHTS,
+}
+
+
+def query_log_msg(rec, request_id: int = 0) -> pb.CommanderQueryLog:
+    """A ``llm.QueryRecord`` as the CommanderQueryLog message that the recording keeps."""
+    return pb.CommanderQueryLog(
+        request_id=request_id, kind=_KINDS.get(rec.kind, 0), backend=rec.backend,
+        model=rec.model, prompt=rec.prompt, raw_reply=rec.raw_reply, parsed_json=rec.parsed_json,
+        latency_s=rec.latency_s, cache_hit=rec.cache_hit, error=rec.error, attempt=rec.attempt,
+        fallback=rec.fallback, repaired=rec.repaired, reasoning=rec.reasoning, n_states=1,
+    )  # fmt: skip
 
 
 def main(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:

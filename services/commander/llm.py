@@ -1,0 +1,662 @@
+"""LLM commanders: chat clients (Ollama, a local transformers model, any OpenAI-compatible
+endpoint) behind one :class:`LLMBackend` that turns states into validated, DAG-feasible options.
+
+The pieces, each replaceable:
+
+- a :class:`ChatClient` sends a chat and a :class:`ReplyFormat` (the reply's fields: free text,
+  a choice among names, a number) and returns the raw reply text. Ollama and OpenAI-compatible
+  servers get the format as a JSON schema; the local model decodes under it (``hf.py``).
+- :class:`LLMBackend` (the commander's ``Backend``) renders the thesis's prompts, answers from its
+  LRU cache when the canonical prompt was seen (6.3.3/5.7), otherwise asks the client, parses
+  and validates the reply (``replies.py``), makes one repair attempt quoting the error, and falls
+  back (previous options or the oracle's, per setting) when that fails too. A backend that keeps
+  failing (connection refused, timeouts, 5xx) opens a :class:`CircuitBreaker`: queries fall back
+  at once until its exponentially growing cool-down ends, then one trial query closes it again.
+  Nothing here raises into the training loop: every failure is counted and recorded.
+- :class:`WeightsAsker` adapts a client to the Mixing Board's ``ask(prompt) -> text``.
+
+Every backend call, cache hit and fallback is kept as a :class:`QueryRecord` that the commander
+service publishes as a ``CommanderQueryLog`` message (and so lands in the MCAP recording).
+API keys are read from the environment at call time and never stored in a record or message.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import re
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+from dagcraft.services.commander import prompts
+from dagcraft.services.commander.core import (
+    SOURCE_CACHE,
+    SOURCE_FALLBACK,
+    SOURCE_LLM,
+    Decision,
+    State,
+)
+from dagcraft.services.commander.oracle import oracle_plan
+from dagcraft.services.commander.replies import ParsedReply, ReplyError, parse_assignment
+from dagcraft.world import WorldSpec
+
+log = logging.getLogger("dagcraft.commander.llm")
+
+TEXT, CHOICE, NUMBER = "text", "choice", "number"
+
+
+class BackendError(RuntimeError):
+    """The backend could not answer (refused, timed out, HTTP error): counts toward the breaker."""
+
+
+@dataclass(frozen=True)
+class ReplyFormat:
+    """The reply's JSON fields in order: (key, kind, choices) with kind text/choice/number."""
+
+    fields: tuple[tuple[str, str, tuple[str, ...]], ...]
+
+    def schema(self) -> dict:
+        props = {}
+        for key, kind, choices in self.fields:
+            if kind == CHOICE:
+                props[key] = {"type": "string", "enum": list(choices)}
+            elif kind == NUMBER:
+                props[key] = {"type": "number"}
+            else:
+                props[key] = {"type": "string"}
+        return {"type": "object", "properties": props, "required": [f[0] for f in self.fields]}
+
+
+def assignment_format(spec: WorldSpec, *, reflection: bool, bits: int | None = None) -> ReplyFormat:
+    """The assignment reply; with ``bits`` the choices are only the DAG-feasible options."""
+    fields = []
+    for key in prompts.reply_keys(spec, reflection=reflection):
+        if key.startswith("agent_"):
+            names = tuple(
+                o.name for o in spec.options if bits is None or spec.option_feasible(o.index, bits)
+            )
+            fields.append((key, CHOICE, names))
+        else:
+            fields.append((key, TEXT, ()))
+    return ReplyFormat(tuple(fields))
+
+
+class ChatClient(Protocol):
+    name: str
+    model: str
+
+    def complete(self, messages: list[dict], fmt: ReplyFormat, timeout_s: float) -> str: ...
+
+
+# ---- settings ----------------------------------------------------------------------------------
+
+
+@dataclass
+class LLMSettings:
+    """How the LLM backend asks and what it does when an answer is unusable (from
+    ``CommanderConfig``; defaults in parentheses)."""
+
+    reflection: bool = True
+    stale_steps: int = 150
+    fallback: str = "previous"  # "previous" | "oracle"
+    repair: bool = True
+    constrain: str = "names"  # "names" | "feasible" (hf/ollama/openai schema choices)
+    timeout_s: float = 30.0
+    cache_size: int = 4096
+    cache_path: str | None = None
+    breaker_failures: int = 3
+    breaker_cooldown_s: float = 5.0
+    breaker_max_cooldown_s: float = 300.0
+
+
+# ---- cache and breaker -------------------------------------------------------------------------
+
+
+class PromptCache:
+    """LRU of canonical prompt -> validated reply (options by name, reasoning). Only valid
+    replies are cached, so a failure is asked again later. ``save``/``load`` persist it as JSON
+    (keys are SHA-256 of the prompt, so the file holds no prompt text)."""
+
+    def __init__(self, size: int = 4096, path: str | Path | None = None):
+        self.size = size
+        self.path = Path(path) if path else None
+        self.data: OrderedDict[str, dict] = OrderedDict()
+        self.hits = self.misses = 0
+        if self.path is not None and self.path.exists():
+            self.load(self.path)
+
+    @staticmethod
+    def key(model: str, messages: list[dict]) -> str:
+        blob = json.dumps([model, messages], sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()
+
+    def get(self, key: str) -> dict | None:
+        hit = self.data.get(key)
+        if hit is None:
+            self.misses += 1
+            return None
+        self.hits += 1
+        self.data.move_to_end(key)
+        return hit
+
+    def put(self, key: str, value: dict) -> None:
+        if self.size <= 0:
+            return
+        self.data[key] = value
+        self.data.move_to_end(key)
+        while len(self.data) > self.size:
+            self.data.popitem(last=False)
+
+    def save(self, path: str | Path | None = None) -> None:
+        target = Path(path or self.path) if (path or self.path) else None
+        if target is None:
+            return
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(target.name + ".tmp")
+        tmp.write_text(json.dumps(list(self.data.items())))
+        os.replace(tmp, target)
+
+    def load(self, path: str | Path) -> None:
+        try:
+            items = json.loads(Path(path).read_text())
+            for k, v in items:
+                if (
+                    isinstance(k, str)
+                    and isinstance(v, dict)
+                    and isinstance(v.get("options"), list)
+                ):
+                    self.put(k, v)
+        except (OSError, ValueError, TypeError) as exc:
+            log.warning("commander cache %s not loaded: %s", path, exc)
+
+
+class CircuitBreaker:
+    """Closed -> open after ``failures`` consecutive backend failures; open for a cool-down
+    that doubles at each re-opening (up to ``max_cooldown_s``); then half-open: one trial
+    call, which closes it on success or re-opens it on failure."""
+
+    def __init__(self, failures: int = 3, cooldown_s: float = 5.0, max_cooldown_s: float = 300.0,
+                 clock: Callable[[], float] = time.monotonic):  # fmt: skip
+        self.failures, self.base, self.max = failures, cooldown_s, max_cooldown_s
+        self.clock = clock
+        self.consecutive = 0
+        self.opened_at: float | None = None
+        self.cooldown = cooldown_s
+        self.opens = 0
+
+    @property
+    def state(self) -> str:
+        if self.opened_at is None:
+            return "closed"
+        return "half-open" if self.clock() - self.opened_at >= self.cooldown else "open"
+
+    def allow(self) -> bool:
+        return self.state != "open"
+
+    def success(self) -> None:
+        self.consecutive = 0
+        self.opened_at = None
+        self.cooldown = self.base
+
+    def failure(self) -> None:
+        self.consecutive += 1
+        if self.opened_at is not None:  # the half-open trial failed: back off further
+            self.cooldown = min(self.cooldown * 2, self.max)
+            self.opened_at = self.clock()
+            self.opens += 1
+        elif self.consecutive >= self.failures:
+            self.opened_at = self.clock()
+            self.opens += 1
+
+
+# ---- the backend -------------------------------------------------------------------------------
+
+
+@dataclass
+class QueryRecord:
+    """One entry of the commander's query log (a CommanderQueryLog message)."""
+
+    kind: str  # "assignment" | "repair" | "weights"
+    backend: str
+    model: str
+    prompt: str
+    raw_reply: str = ""
+    parsed_json: str = ""
+    latency_s: float = 0.0
+    cache_hit: bool = False
+    error: str = ""
+    attempt: int = 1
+    fallback: bool = False
+    repaired: bool = False
+    reasoning: str = ""
+
+
+@dataclass
+class _Outcome:
+    parsed: ParsedReply | None
+    records: list[QueryRecord] = field(default_factory=list)
+
+
+class LLMBackend:
+    """The commander's backend for an LLM: see the module docstring."""
+
+    fast = False  # answered off the bus callback thread (a query takes seconds)
+
+    def __init__(self, spec: WorldSpec, client: ChatClient, settings: LLMSettings | None = None,
+                 display_names: dict[str, str] | None = None):  # fmt: skip
+        self.spec = spec
+        self.client = client
+        self.s = settings or LLMSettings()
+        if self.s.fallback not in ("previous", "oracle"):
+            raise ValueError(f"fallback must be 'previous' or 'oracle', got {self.s.fallback!r}")
+        if self.s.constrain not in ("names", "feasible"):
+            raise ValueError(f"constrain must be 'names' or 'feasible', got {self.s.constrain!r}")
+        self.name = client.name
+        self.display_names = dict(display_names or {})
+        self.cache = PromptCache(self.s.cache_size, self.s.cache_path)
+        self.breaker = CircuitBreaker(
+            self.s.breaker_failures, self.s.breaker_cooldown_s, self.s.breaker_max_cooldown_s
+        )
+        self.records: deque[QueryRecord] = deque(maxlen=10_000)
+        self.counters = dict.fromkeys(
+            ("decisions", "queries", "cache_hits", "parse_failures", "repairs", "repaired",
+             "fallbacks", "backend_errors", "breaker_open_skips"), 0,
+        )  # fmt: skip
+        self._lock = threading.Lock()
+
+    # the Backend protocol
+    def decide(self, states: list[State]) -> list[Decision]:
+        with self._lock:
+            return [self._decide_one(s) for s in states]
+
+    def _decide_one(self, st: State) -> Decision:
+        self.counters["decisions"] += 1
+        ps = prompts.PromptState(st.bits, tuple(st.options) or self.spec.initial_option_indices,
+                                 tuple(st.triggers) or (0,) * self.spec.n_agents)  # fmt: skip
+        reflect = self.s.reflection and ps.stale
+        msgs = prompts.messages(self.spec, ps, reflection=reflect, stale_steps=self.s.stale_steps,
+                                display_names=self.display_names)  # fmt: skip
+        key = PromptCache.key(self.client.model, msgs)
+        hit = self.cache.get(key)
+        if hit is not None:
+            idx = self.spec.option_index
+            if all(n in idx for n in hit["options"]):
+                opts = tuple(idx[n] for n in hit["options"])
+                if all(self.spec.option_feasible(o, st.bits) for o in opts):
+                    self.counters["cache_hits"] += 1
+                    self._record(QueryRecord("assignment", self.name, self.client.model,
+                                             msgs[-1]["content"], cache_hit=True,
+                                             reasoning=hit.get("reasoning", ""),
+                                             parsed_json=json.dumps(hit["options"])))  # fmt: skip
+                    return Decision(opts, SOURCE_CACHE, hit.get("reasoning", ""))
+        if not self.breaker.allow():
+            self.counters["breaker_open_skips"] += 1
+            return self._fallback(st, msgs, "the backend's circuit breaker is open")
+        out = self._ask(msgs, ps, reflect)
+        for r in out.records:
+            self._record(r)
+        if out.parsed is None:
+            err = out.records[-1].error if out.records else "no reply"
+            return self._fallback(st, msgs, err, logged=True)
+        names = [self.spec.options[o].name for o in out.parsed.options]
+        self.cache.put(key, {"options": names, "reasoning": out.parsed.reasoning})
+        return Decision(out.parsed.options, SOURCE_LLM, out.parsed.reasoning)
+
+    def _ask(self, msgs: list[dict], ps: prompts.PromptState, reflect: bool) -> _Outcome:
+        fmt = assignment_format(
+            self.spec, reflection=reflect, bits=ps.bits if self.s.constrain == "feasible" else None
+        )
+        out = _Outcome(None)
+        convo = list(msgs)
+        attempts = 2 if self.s.repair else 1
+        for attempt in range(1, attempts + 1):
+            kind = "assignment" if attempt == 1 else "repair"
+            rec = QueryRecord(
+                kind, self.name, self.client.model, convo[-1]["content"], attempt=attempt
+            )
+            self.counters["queries"] += 1
+            if attempt > 1:
+                self.counters["repairs"] += 1
+            t0 = time.perf_counter()
+            try:
+                raw = self.client.complete(convo, fmt, self.s.timeout_s)
+                if not isinstance(raw, str):
+                    raise BackendError(f"the client returned {type(raw).__name__}, not text")
+            except Exception as exc:  # any client failure: counted, breaker, fallback
+                rec.latency_s = time.perf_counter() - t0
+                rec.error = f"backend error: {_describe(exc)}"
+                self.counters["backend_errors"] += 1
+                self.breaker.failure()
+                out.records.append(rec)
+                return out
+            rec.latency_s = time.perf_counter() - t0
+            rec.raw_reply = raw
+            self.breaker.success()
+            try:
+                parsed = parse_assignment(raw, self.spec, ps.bits)
+            except ReplyError as exc:
+                rec.error = f"invalid reply: {exc}"
+                self.counters["parse_failures"] += 1
+                out.records.append(rec)
+                convo = [*convo, {"role": "assistant", "content": raw[:2000]},
+                         {"role": "user", "content": prompts.repair_prompt(str(exc), self.spec)}]  # fmt: skip
+                continue
+            rec.parsed_json = parsed.as_json(self.spec)
+            rec.reasoning = parsed.reasoning
+            rec.repaired = attempt > 1
+            if rec.repaired:
+                self.counters["repaired"] += 1
+            out.records.append(rec)
+            out.parsed = parsed
+            return out
+        return out
+
+    def _fallback(
+        self, st: State, msgs: list[dict], reason: str, *, logged: bool = False
+    ) -> Decision:
+        self.counters["fallbacks"] += 1
+        oracle = oracle_plan(self.spec, st.bits)
+        if self.s.fallback == "oracle" or not st.options:
+            opts = oracle
+        else:  # keep each agent's option while it is still feasible, else the oracle's
+            opts = tuple(o if self.spec.option_feasible(o, st.bits) else oracle[a]
+                         for a, o in enumerate(st.options))  # fmt: skip
+        if logged and self.records:
+            self.records[-1].fallback = True
+        else:
+            self._record(QueryRecord("assignment", self.name, self.client.model,
+                                     msgs[-1]["content"], error=reason, fallback=True))  # fmt: skip
+        log_once(f"fallback: {reason[:80]}")
+        return Decision(opts, SOURCE_FALLBACK, f"fallback ({self.s.fallback}): {reason}")
+
+    def _record(self, rec: QueryRecord) -> None:
+        self.records.append(rec)
+
+    def drain_records(self) -> list[QueryRecord]:
+        with self._lock:
+            out = list(self.records)
+            self.records.clear()
+        return out
+
+    def set_alias(self, target: str, display: str) -> None:
+        self.display_names[target] = display
+
+    def close(self) -> None:
+        if self.s.cache_path:
+            self.cache.save()
+        close = getattr(self.client, "close", None)
+        if close is not None:
+            close()
+
+
+_logged: set[str] = set()
+
+
+def log_once(msg: str) -> None:
+    """Log a warning the first time this message (kind) is seen in the process."""
+    if msg not in _logged:
+        _logged.add(msg)
+        log.warning("%s (logged once; see the query log for every case)", msg)
+
+
+def _describe(exc: BaseException) -> str:
+    text = f"{type(exc).__name__}: {exc}"
+    return redact(text)[:300]
+
+
+_SECRET = re.compile(r"(Bearer\s+)[A-Za-z0-9._\-]+|(sk-)[A-Za-z0-9._\-]+")
+
+
+def redact(text: str) -> str:
+    """Blank anything that looks like a bearer token or API key."""
+    return _SECRET.sub(lambda m: (m.group(1) or m.group(2)) + "***", text)
+
+
+# ---- clients -----------------------------------------------------------------------------------
+
+
+@dataclass
+class ClientSettings:
+    """What a client needs (from CommanderConfig)."""
+
+    model: str = ""
+    host: str = "http://127.0.0.1:11434"
+    base_url: str = "http://127.0.0.1:8000/v1"
+    api_key_env: str = "OPENAI_API_KEY"
+    temperature: float = 0.0
+    seed: int = 0
+    num_predict: int = 256
+    keep_alive: str = "10m"
+    adapter: str | None = None
+    load_in_4bit: bool = False
+    reasoning_tokens: int = 24
+    torch_threads: int = 1
+    json_mode: str = "schema"  # openai: "schema" | "object" | "none"
+
+
+class OllamaClient:
+    """The official ``ollama`` client; the reply format goes as a JSON schema in ``format``.
+    The client's own timeout is None (waits forever) unless given: it is always given here."""
+
+    name = "ollama"
+
+    def __init__(self, s: ClientSettings):
+        import ollama
+
+        self.ollama = ollama
+        self.s = s
+        self.model = s.model or "qwen2.5:7b"
+        self._clients: dict[float, object] = {}
+
+    def _client(self, timeout_s: float):
+        c = self._clients.get(timeout_s)
+        if c is None:
+            c = self._clients[timeout_s] = self.ollama.Client(host=self.s.host, timeout=timeout_s)
+        return c
+
+    def complete(self, messages: list[dict], fmt: ReplyFormat, timeout_s: float) -> str:
+        try:
+            resp = self._client(timeout_s).chat(
+                model=self.model, messages=messages, format=fmt.schema(), stream=False,
+                keep_alive=self.s.keep_alive,
+                options={"temperature": self.s.temperature, "seed": self.s.seed,
+                         "num_predict": self.s.num_predict},
+            )  # fmt: skip
+        except self.ollama.ResponseError as exc:
+            raise BackendError(f"ollama HTTP {exc.status_code}: {str(exc.error)[:200]}") from None
+        except ConnectionError as exc:
+            raise BackendError(f"ollama unreachable at {self.s.host}: {exc}") from None
+        except Exception as exc:  # httpx timeouts and transport errors come through raw
+            raise BackendError(f"ollama: {type(exc).__name__}: {exc}") from None
+        return resp.message.content or ""
+
+    def models(self, timeout_s: float = 5.0) -> list[str]:
+        """The server's models (/api/tags): a health check."""
+        try:
+            listed = self._client(timeout_s).list()
+        except Exception as exc:
+            raise BackendError(f"ollama: {type(exc).__name__}: {exc}") from None
+        return [m.model for m in listed.models]
+
+
+class OpenAIClient:
+    """Any OpenAI-compatible ``/chat/completions`` endpoint (vLLM, llama.cpp server, cloud
+    gateways such as Gemini's OpenAI-compatible API). The key is read from the environment
+    variable named ``api_key_env`` at each call; it never enters a log or record."""
+
+    name = "openai"
+
+    def __init__(self, s: ClientSettings):
+        import httpx
+
+        self.httpx = httpx
+        self.s = s
+        self.model = s.model or "gpt-4o-mini"
+        self.http = httpx.Client()
+
+    def complete(self, messages: list[dict], fmt: ReplyFormat, timeout_s: float) -> str:
+        body: dict = {"model": self.model, "messages": messages, "temperature": self.s.temperature,
+                      "seed": self.s.seed, "max_tokens": self.s.num_predict}  # fmt: skip
+        if self.s.json_mode == "schema":
+            body["response_format"] = {
+                "type": "json_schema",
+                "json_schema": {"name": "reply", "schema": fmt.schema(), "strict": True},
+            }
+        elif self.s.json_mode == "object":
+            body["response_format"] = {"type": "json_object"}
+        headers = {}
+        key = os.environ.get(self.s.api_key_env, "")
+        if key:
+            headers["Authorization"] = f"Bearer {key}"
+        url = self.s.base_url.rstrip("/") + "/chat/completions"
+        try:
+            r = self.http.post(url, json=body, headers=headers, timeout=timeout_s)
+        except self.httpx.HTTPError as exc:
+            raise BackendError(f"openai endpoint: {type(exc).__name__}: {exc}") from None
+        if r.status_code != 200:
+            raise BackendError(f"openai endpoint HTTP {r.status_code}: {redact(r.text[:200])}")
+        try:
+            return r.json()["choices"][0]["message"]["content"] or ""
+        except (ValueError, KeyError, IndexError, TypeError) as exc:
+            raise BackendError(f"openai endpoint: unexpected response shape ({exc})") from None
+
+    def close(self) -> None:
+        self.http.close()
+
+
+class HFClient:
+    """A local transformers model (default SmolLM2-135M-Instruct), decoding under the reply
+    format (``hf.ConstrainedDecoder``): every reply is valid JSON with allowed option names.
+    The timeout is not enforced mid-generation (it is bounded by ``reasoning_tokens`` and the
+    option tries); the sims' own assignment timeout still applies."""
+
+    name = "hf"
+
+    def __init__(self, s: ClientSettings):
+        self.s = s
+        self.model = s.model or "smollm2"
+        if s.adapter:
+            self.model += f"+{Path(s.adapter).name}"
+        self._decoder = None
+        self._init_lock = threading.Lock()
+
+    @property
+    def decoder(self):
+        with self._init_lock:
+            if self._decoder is None:
+                import torch
+
+                from dagcraft.services.commander import hf
+
+                if self.s.torch_threads:
+                    torch.set_num_threads(self.s.torch_threads)
+                t0 = time.perf_counter()
+                net, tok = hf.load_model(self.s.model or hf.SMOLLM2, adapter=self.s.adapter,
+                                         load_in_4bit=self.s.load_in_4bit)  # fmt: skip
+                log.info("hf model %s loaded in %.1f s", self.model, time.perf_counter() - t0)
+                self._decoder = hf.ConstrainedDecoder(net, tok)
+            return self._decoder
+
+    def complete(self, messages: list[dict], fmt: ReplyFormat, timeout_s: float) -> str:
+        from dagcraft.services.commander.hf import Segment
+
+        segs: list = []
+        for i, (key, kind, choices) in enumerate(fmt.fields):
+            sep = "{" if i == 0 else ", "
+            if kind == TEXT:
+                segs += [Segment("literal", f'{sep}"{key}": "'),
+                         Segment("text", max_tokens=self.s.reasoning_tokens), Segment("literal", '"')]  # fmt: skip
+            elif kind == CHOICE:
+                segs += [Segment("literal", f'{sep}"{key}": "'),
+                         Segment("choice", choices=tuple(c + '"' for c in choices))]  # fmt: skip
+            else:
+                segs += [Segment("literal", f'{sep}"{key}": '), Segment("number", max_tokens=6)]
+        segs.append(Segment("literal", "}"))
+        return self.decoder.render(messages, segs)
+
+
+class ScriptedClient:
+    """A client whose replies are scripted: a list (cycled), or ``fn(messages) -> text``;
+    an Exception instance in the list is raised. For tests and the fake backend."""
+
+    name = "scripted"
+
+    def __init__(self, replies: Sequence | Callable, model: str = "scripted"):
+        self.replies, self.model = replies, model
+        self.calls: list[list[dict]] = []
+
+    def complete(self, messages: list[dict], fmt: ReplyFormat, timeout_s: float) -> str:
+        self.calls.append(messages)
+        if callable(self.replies):
+            out = self.replies(messages)
+        else:
+            out = self.replies[(len(self.calls) - 1) % len(self.replies)]
+        if isinstance(out, BaseException):
+            raise out
+        return out
+
+
+CLIENTS = {"ollama": OllamaClient, "openai": OpenAIClient, "hf": HFClient}
+
+
+def make_client(kind: str, s: ClientSettings) -> ChatClient:
+    try:
+        return CLIENTS[kind](s)
+    except KeyError:
+        raise ValueError(f"unknown LLM client {kind!r} (one of {', '.join(CLIENTS)})") from None
+
+
+# ---- the Mixing Board's weight query -------------------------------------------------------------
+
+_WEIGHT_KEY = re.compile(r'^\s*"(w_[^"]+)":\s*<float', re.M)
+
+
+class WeightsAsker:
+    """``ask(prompt) -> reply text`` for the Mixing Board (5.4): the situation report as the
+    user turn; the reply format is a reasoning string then one number per ``w_<display>`` key
+    the report lists (read from the report itself, so aliases after a semantic shift apply).
+    Exceptions propagate: the board's WeightBridge retries and counts them."""
+
+    def __init__(self, client: ChatClient, timeout_s: float = 30.0):
+        self.client = client
+        self.name = client.name
+        self.model = client.model
+        self.timeout_s = timeout_s
+
+    def __call__(self, prompt: str) -> str:
+        keys = _WEIGHT_KEY.findall(prompt)
+        fields = [("reasoning", TEXT, ())] + [(k, NUMBER, ()) for k in keys]
+        return self.client.complete([{"role": "user", "content": prompt}],
+                                    ReplyFormat(tuple(fields)), self.timeout_s)  # fmt: skip
+
+
+# ---- from a config ---------------------------------------------------------------------------
+
+
+def client_from_config(c) -> ChatClient:
+    """The chat client a ``CommanderConfig`` names (backend hf / ollama / openai)."""
+    s = ClientSettings(
+        model=c.model, host=c.host, base_url=c.base_url, api_key_env=c.api_key_env,
+        temperature=c.temperature, seed=c.seed, num_predict=c.num_predict,
+        keep_alive=c.keep_alive, adapter=c.adapter, load_in_4bit=c.load_in_4bit,
+        reasoning_tokens=c.reasoning_tokens, torch_threads=c.torch_threads, json_mode=c.json_mode,
+    )  # fmt: skip
+    return make_client(c.backend, s)
+
+
+def settings_from_config(cfg) -> LLMSettings:
+    """LLMSettings from a ``TrainConfig`` (its commander and hrl sections)."""
+    c = cfg.commander
+    return LLMSettings(
+        reflection=cfg.hrl.reflection, stale_steps=cfg.hrl.stale_steps, fallback=c.fallback,
+        repair=c.repair, constrain=c.constrain, timeout_s=c.timeout_s, cache_size=c.cache_size,
+        cache_path=c.cache_path, breaker_failures=c.breaker_failures,
+        breaker_cooldown_s=c.breaker_cooldown_s, breaker_max_cooldown_s=c.breaker_max_cooldown_s,
+    )  # fmt: skip
