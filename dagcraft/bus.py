@@ -127,7 +127,7 @@ PROTOBUF_MIME = "application/protobuf"
 _DEFAULT_MIME = "zenoh/bytes"  # what Zenoh reports when the publisher set no encoding
 _MODES = ("peer", "client", "router")
 _HOST = r"\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+"
-_ENDPOINT = re.compile(rf"^tcp/(?P<host>{_HOST}):(?P<port>[0-9]{{1,5}})$")
+_ENDPOINT = re.compile(rf"^(?:tcp|tls)/(?P<host>{_HOST}):(?P<port>[0-9]{{1,5}})$")
 _LOG_ONCE_LIMIT = 10_000  # distinct (key, reason) pairs remembered for log-once
 _TOPIC_CACHE_LIMIT = 10_000
 
@@ -191,7 +191,8 @@ def free_port(host: str = DEFAULT_HOST) -> int:
 
 
 def check_endpoint(ep: str) -> str:
-    """Return ``ep`` if it is ``tcp/HOST:PORT`` (port 1-65535), else raise ``ValueError``.
+    """Return ``ep`` if it is ``tcp/HOST:PORT`` or ``tls/HOST:PORT`` (port 1-65535), else raise
+    ``ValueError`` (``tls/`` needs the ``transport/link/tls`` settings, see deploy/zenoh/secure).
 
     HOST is an IPv4 address, a host name or a bracketed IPv6 address. Other protocols
     (``udp/``, ``quic/`` ...), port 0 (Zenoh cannot report the port it picked: use

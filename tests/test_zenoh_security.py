@@ -1,0 +1,156 @@
+"""The multi-host Zenoh configs (deploy/zenoh/secure/) do what they say, on 127.0.0.1.
+
+The router and client configs are built by the same functions that write the committed files
+(``scripts/gen_zenoh_configs.py``), with a test CA and router certificate made here by the
+``openssl`` CLI and random passwords. Shown: a client with the right password connects over
+TLS and its messages flow; a wrong password (or an unknown user) is refused at open(); a
+publish the ACL forbids (the sim publishing policy weights) is dropped by the router while the
+sim's own topics still flow; a client that does not trust the CA cannot connect.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import secrets
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from dagcraft import topics
+from dagcraft.bus import Bus, free_port, wait_for
+from dagcraft.proto import pb
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl CLI")
+
+
+def _generator():
+    spec = importlib.util.spec_from_file_location(
+        "gen_zenoh_configs", ROOT / "scripts" / "gen_zenoh_configs.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+GEN = _generator()
+
+
+def _openssl(*args: str, cwd: Path) -> None:
+    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=60)
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A test CA and a router certificate for 127.0.0.1 / localhost, plus a password file."""
+    d = tmp_path_factory.mktemp("pki")
+    _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out",
+             "ca.pem", "-days", "2", "-subj", "/CN=dagcraft test CA", cwd=d)  # fmt: skip
+    (d / "san.cnf").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n")
+    _openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router.key", "-out",
+             "router.csr", "-subj", "/CN=localhost", cwd=d)  # fmt: skip
+    _openssl("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+             "-CAcreateserial", "-out", "router.pem", "-days", "2", "-extfile", "san.cnf", cwd=d)  # fmt: skip
+    passwords = {user: secrets.token_urlsafe(16) for user in GEN.USERS}
+    (d / "passwords.txt").write_text("".join(f"{u}:{p}\n" for u, p in passwords.items()))
+    (d / "passwords.json").write_text(json.dumps(passwords))
+    return d
+
+
+@pytest.fixture(scope="module")
+def router(pki: Path):
+    import zenoh
+
+    ep = f"tls/127.0.0.1:{free_port()}"
+    text = GEN.secure_router(ep, secrets_dir=str(pki))
+    session = zenoh.open(zenoh.Config.from_json5(text))
+    yield ep
+    session.close()
+
+
+def _client(pki: Path, router: str, user: str, password: str | None = None, **kw) -> Bus:
+    import zenoh
+
+    passwords = json.loads((pki / "passwords.json").read_text())
+    text = GEN.secure_client(user, router, passwords.get(user, "") if password is None
+                             else password, secrets_dir=str(pki))  # fmt: skip
+    cfg = json.loads(text)
+    cfg["connect"]["timeout_ms"] = kw.get("timeout_ms", 3000)
+    cfg.update(kw.get("override", {}))
+    return Bus(zenoh.Config.from_json5(json.dumps(cfg)), name=user)
+
+
+def test_every_generated_config_keeps_the_network_rule() -> None:
+    for name, text in GEN.generate().items():
+        cfg = json.loads(text)
+        assert cfg["scouting"]["multicast"]["enabled"] is False, name
+        for ep in cfg["listen"]["endpoints"] + cfg["connect"]["endpoints"]:
+            assert ep.split("/")[0] in ("tcp", "tls"), (name, ep)
+        if name.startswith("secure/"):
+            assert all(ep.startswith("tls/") for ep in cfg["connect"]["endpoints"]), name
+    secure = json.loads(GEN.generate()["secure/router.json5"])
+    assert secure["access_control"]["enabled"] and secure["access_control"][
+        "default_permission"] == "deny"  # fmt: skip
+    assert secure["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+
+
+def test_right_password_connects_and_flows_over_tls(pki: Path, router: str) -> None:
+    with _client(pki, router, "sim") as sim, _client(pki, router, "learner") as learner:
+        got: list[pb.RolloutBatch] = []
+        learner.subscribe(topics.ROLLOUT.subscription("r"), lambda k, m: got.append(m))
+        key = topics.ROLLOUT.key("r", worker=0)
+        assert wait_for(lambda: (sim.publish(key, pb.RolloutBatch(worker=0)), got)[1], 10.0, 0.1)
+
+
+@pytest.mark.parametrize(("user", "password"), [("sim", "wrong"), ("nobody", "x"), ("sim", "")])
+def test_wrong_password_is_refused(pki: Path, router: str, user: str, password: str) -> None:
+    with pytest.raises(ConnectionError):
+        _client(pki, router, user, password, timeout_ms=1500).close()
+
+
+def test_a_forbidden_publish_is_dropped(pki: Path, router: str) -> None:
+    """The sim may publish rollouts but not policy weights: the router drops the latter."""
+    with (
+        _client(pki, router, "sim") as sim,
+        _client(pki, router, "learner") as learner,
+        _client(pki, router, "monitor") as monitor,
+        _client(pki, router, "sim") as other_sim,
+    ):
+        seen: list[str] = []
+        monitor.subscribe_raw("dagcraft/**", lambda k, p, s, t: seen.append(k))
+        sims: list[pb.PolicyWeights] = []  # another sim process (its own session: a session
+        # delivers its own puts to its own subscribers without the router)
+        other_sim.subscribe(topics.POLICY.key("r"), lambda k, m: sims.append(m))
+        policy, rollout = topics.POLICY.key("r"), topics.ROLLOUT.key("r", worker=0)
+        # the learner's policy reaches the sim (allowed both ways) ...
+        assert wait_for(lambda: (learner.publish(policy, pb.PolicyWeights(version=1)), sims)[1],
+                        10.0, 0.1)  # fmt: skip
+        # ... a policy from the sim reaches nobody, while its rollouts do
+        for _ in range(5):
+            sim.publish(policy, pb.PolicyWeights(version=666))
+            sim.publish(rollout, pb.RolloutBatch(worker=0))
+        assert wait_for(lambda: seen.count(rollout) >= 5, 10.0)
+        assert all(m.version != 666 for m in sims)
+        n_policy = seen.count(policy)  # only the learner's
+        assert n_policy == len([m for m in sims if m.version == 1])
+        # and the commander cannot publish rollouts either
+        with _client(pki, router, "commander") as commander:
+            for _ in range(3):
+                commander.publish(rollout, pb.RolloutBatch(worker=9))
+            sim.publish(rollout, pb.RolloutBatch(worker=0))
+            assert wait_for(lambda: seen.count(rollout) >= 6, 10.0)
+        assert seen.count(rollout) == 6
+
+
+def test_a_client_without_the_ca_cannot_connect(pki: Path, router: str, tmp_path: Path) -> None:
+    other = tmp_path / "other"
+    other.mkdir()
+    _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out",
+             "ca.pem", "-days", "2", "-subj", "/CN=another CA", cwd=other)  # fmt: skip
+    override = {"transport": {"auth": {"usrpwd": {"user": "sim", "password": "x"}},
+                              "link": {"tls": {"root_ca_certificate": str(other / "ca.pem")}}}}  # fmt: skip
+    with pytest.raises(ConnectionError):
+        _client(pki, router, "sim", timeout_ms=1500, override=override).close()
