@@ -5,7 +5,9 @@
 #
 # Every service is the same image (Dockerfile); its `command:` picks the service. They all
 # connect to the router as `tcp/zenohd:7447` inside the `dagcraft` network. Host ports are
-# published on 127.0.0.1 only (zenohd 7447, prometheus 9090, grafana 3000, ollama 11434).
+# published on 127.0.0.1 only (zenohd 7447, the monitor's dashboard 9180, prometheus 9090,
+# grafana 3000, ollama 11434). Inside the network the services serve /metrics on 0.0.0.0
+# (`--metrics-host`) so Prometheus can scrape them; those ports are not published.
 # The learner and the monitor write to ./runs/compose (checkpoints, stats, recordings); ./runs
 # must be writable by the image's uid (build with --build-arg DAGCRAFT_UID=$(id -u)).
 #
@@ -39,9 +41,11 @@ services:
     command: ["python", "-m", "dagcraft.services.monitor.service",
               "--connect", "tcp/zenohd:7447", "--run-id", "compose",
               "--config", "configs/hrl_oracle.yaml", "--run-dir", "/app/runs/compose",
-              "--sim-workers", "1"]
+              "--sim-workers", "1", "--metrics-host", "0.0.0.0", "--dashboard-port", "9180"]
     volumes:
       - ./runs:/app/runs
+    ports:
+      - "127.0.0.1:9180:9180"  # the dashboard
     depends_on:
       zenohd:
         condition: service_started
@@ -53,7 +57,7 @@ services:
     command: ["python", "-m", "dagcraft.services.commander.service",
               "--connect", "tcp/zenohd:7447", "--run-id", "compose",
               "--config", "configs/hrl_oracle.yaml", "--run-dir", "/app/runs/compose",
-              "--sim-workers", "1"]
+              "--sim-workers", "1", "--metrics-host", "0.0.0.0"]
     depends_on:
       zenohd:
         condition: service_started
@@ -67,7 +71,7 @@ services:
     command: ["python", "-m", "dagcraft.services.learner.service",
               "--connect", "tcp/zenohd:7447", "--run-id", "compose",
               "--config", "configs/hrl_oracle.yaml", "--run-dir", "/app/runs/compose",
-              "--sim-workers", "1"]
+              "--sim-workers", "1", "--metrics-host", "0.0.0.0"]
     volumes:
       - ./runs:/app/runs
     depends_on:
@@ -85,7 +89,7 @@ services:
   #     command: ["python", "-m", "dagcraft.services.sim.service",
   #               "--connect", "tcp/zenohd:7447", "--run-id", "compose",
   #               "--config", "configs/hrl_oracle.yaml", "--run-dir", "/app/runs/compose",
-  #               "--worker", "1", "--sim-workers", "2"]
+  #               "--worker", "1", "--sim-workers", "2", "--metrics-host", "0.0.0.0"]
   #     depends_on: {zenohd: {condition: service_started}, monitor: {condition: service_started}}
   #     networks: [dagcraft]
   #
@@ -96,7 +100,7 @@ services:
     command: ["python", "-m", "dagcraft.services.sim.service",
               "--connect", "tcp/zenohd:7447", "--run-id", "compose",
               "--config", "configs/hrl_oracle.yaml", "--run-dir", "/app/runs/compose",
-              "--worker", "0", "--sim-workers", "1"]
+              "--worker", "0", "--sim-workers", "1", "--metrics-host", "0.0.0.0"]
     depends_on:
       zenohd:
         condition: service_started
@@ -119,6 +123,7 @@ services:
     image: grafana/grafana
     volumes:
       - ./grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./grafana/dashboards:/etc/dagcraft/grafana-dashboards:ro
       - grafana-data:/var/lib/grafana
     ports:
       - "127.0.0.1:3000:3000"

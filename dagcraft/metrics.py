@@ -136,6 +136,8 @@ class ServiceMetrics:
         self.episodes = counter("dagcraft_sim_episodes_total",
                                 "Finished episodes by outcome (goal, game_over, truncated).",
                                 ("outcome",))  # fmt: skip
+        for outcome in ("goal", "game_over", "truncated"):  # known values: exposed from the start
+            self.episodes.labels(outcome)
         self.episode_return = Histogram("dagcraft_sim_episode_return",
                                         "Undiscounted team return of finished episodes.",
                                         buckets=RETURN_BUCKETS, registry=reg)  # fmt: skip

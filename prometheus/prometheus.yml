@@ -1,10 +1,12 @@
 # Prometheus scrape config for the compose deployment (docker-compose.yml mounts it at
 # /etc/prometheus/prometheus.yml). One job per dagcraft service; the targets are compose
-# service names on the private `dagcraft` network, and each port must match the /metrics port
-# that service serves (the monitor issue adds the endpoints).
+# service names on the private `dagcraft` network, each on the default /metrics port of that
+# service (dagcraft/metrics.py: monitor 9100, commander 9101, learner 9102, sim worker i 9103+i;
+# `--metrics-port` changes it). The job names are what the Grafana dashboard shows as {{job}}.
 #
-# metrics_path is /metrics/ with the trailing slash: prometheus-client's ASGI app, mounted at
-# /metrics, answers /metrics with a redirect to /metrics/.
+# metrics_path is /metrics/ with the trailing slash: dagcraft's servers (prometheus-client's
+# start_http_server) answer on any path, and prometheus-client's ASGI app, mounted at /metrics,
+# answers /metrics with a redirect to /metrics/, so this path works with either.
 #
 # Validate: promtool check config prometheus/prometheus.yml
 
@@ -28,7 +30,7 @@ scrape_configs:
     static_configs:
       - targets: ["learner:9102"]
 
-  # With more sim workers, list each one (sim-1:9103, ...).
+  # With more sim workers, list each one (sim-1:9104, sim-2:9105, ...).
   - job_name: sim
     metrics_path: /metrics/
     static_configs:
