@@ -6,5 +6,5 @@ thesis: Table 10 (No-EMA); Figures 27-29
 base: configs/mixing_noema.yaml
 seeds: [0]
 run: in-process
-budget: 4000000
+budget: 3500000
 needs: []

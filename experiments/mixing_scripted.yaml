@@ -6,5 +6,5 @@ thesis: Table 10 (With-EMA); Figures 19-21 (the LLM Mixing Boards), 27-29
 base: configs/mixing_scripted.yaml
 seeds: [0]
 run: in-process
-budget: 4000000
+budget: 3500000
 needs: []

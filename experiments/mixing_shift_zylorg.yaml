@@ -10,5 +10,5 @@ overrides:
     backend: scripted
 seeds: [0]
 run: in-process
-budget: 10000000
+budget: 9000000
 needs: []
