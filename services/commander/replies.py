@@ -88,20 +88,28 @@ def parse_assignment(text: str, spec: WorldSpec, bits: int) -> ParsedReply:
     obj = extract_json(text)
     by_upper = {o.name.upper(): o.index for o in spec.options}
     options: list[int] = []
+    errors: list[str] = []  # every problem at once: the repair attempt can fix them all
     for a in range(spec.n_agents):
         key = option_key(a)
         if key not in obj:
-            raise ReplyError(f'the key "{key}" is missing')
+            errors.append(f'the key "{key}" is missing')
+            continue
         value = obj[key]
         if not isinstance(value, str):
-            raise ReplyError(f'"{key}" must be an option name (a string), got {json.dumps(value)}')
+            errors.append(
+                f'"{key}" must be an option name (a string), got {json.dumps(value)[:40]}'
+            )
+            continue
         name = value.strip().strip("\"'").upper().replace(" ", "_")
         if name not in by_upper:
-            raise ReplyError(f'"{key}": "{value[:40]}" is not one of the Available Options')
+            errors.append(f'"{key}": "{value[:40]}" is not one of the Available Options')
+            continue
         idx = by_upper[name]
         if not spec.option_feasible(idx, bits):
-            raise ReplyError(_infeasible(spec, idx, bits, key))
+            errors.append(_infeasible(spec, idx, bits, key))
         options.append(idx)
+    if errors:
+        raise ReplyError("; ".join(errors))
     return ParsedReply(tuple(options), _text(obj.get(DAG_CHECK)), _text(obj.get(REFLECTION)))
 
 

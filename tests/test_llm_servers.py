@@ -1,0 +1,214 @@
+"""The ollama and openai backends against fake HTTP servers (FastAPI + uvicorn on 127.0.0.1):
+the real ``ollama`` client and the real HTTP path, with good replies, malformed JSON, wrong
+option names, infeasible options, slow replies (timeout), 500 errors and a refused connection.
+Each case checks what training would see: a valid, DAG-feasible decision and the right counter."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+
+import pytest
+import uvicorn
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+
+from dagcraft.services.commander.core import SOURCE_FALLBACK, SOURCE_LLM, State
+from dagcraft.services.commander.llm import (
+    ClientSettings,
+    LLMBackend,
+    LLMSettings,
+    OllamaClient,
+    OpenAIClient,
+)
+from dagcraft.services.sim.options import NONE, SUCCESS
+from dagcraft.world import load_world
+
+SPEC = load_world()
+OPT = SPEC.option_index
+WOOD_STONE = SPEC.bits(["wood", "stone"])
+SECRET = "sk-test-very-secret-key-123"
+
+
+def good(a0="CRAFT_PICKAXE", a1="CRAFT_PICKAXE") -> str:
+    return json.dumps(
+        {"dag_check": "wood and stone are had", "agent_0_option": a0, "agent_1_option": a1}
+    )
+
+
+class FakeLLMServer:
+    """One server speaking both APIs; ``script`` is a list of behaviours, one per request
+    (the last one repeats): a reply text, or "500", or ("slow", seconds, text)."""
+
+    def __init__(self):
+        self.script: list = [good()]
+        self.requests: list[dict] = []
+        self.headers: list[dict] = []
+        app = FastAPI()
+
+        @app.post("/api/chat")
+        async def chat(req: Request):
+            return await self._answer(req, ollama=True)
+
+        @app.post("/v1/chat/completions")
+        async def completions(req: Request):
+            return await self._answer(req, ollama=False)
+
+        @app.get("/api/tags")
+        async def tags():
+            return {"models": [{"name": "qwen2.5:7b", "model": "qwen2.5:7b", "size": 1,
+                                "digest": "0", "modified_at": "2026-12-13T00:00:00Z"}]}  # fmt: skip
+
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        cfg = uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning")
+        self.server = uvicorn.Server(cfg)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    async def _answer(self, req: Request, *, ollama: bool):
+        body = await req.json()
+        self.requests.append(body)
+        self.headers.append(dict(req.headers))
+        i = min(len(self.requests) - 1, len(self.script) - 1)
+        what = self.script[i]
+        if what == "500":
+            return JSONResponse({"error": "model crashed"}, status_code=500)
+        if isinstance(what, tuple):  # ("slow", seconds, text)
+            import asyncio
+
+            await asyncio.sleep(what[1])
+            what = what[2]
+        if ollama:
+            return {"model": body["model"], "created_at": "2026-12-13T00:00:00Z",
+                    "message": {"role": "assistant", "content": what}, "done": True}  # fmt: skip
+        return {"id": "x", "object": "chat.completion", "model": body["model"],
+                "choices": [{"index": 0, "message": {"role": "assistant", "content": what},
+                             "finish_reason": "stop"}]}  # fmt: skip
+
+    def __enter__(self):
+        self.thread.start()
+        deadline = time.monotonic() + 10
+        while not self.server.started:
+            if time.monotonic() > deadline:
+                raise RuntimeError("fake server did not start")
+            time.sleep(0.02)
+        return self
+
+    def __exit__(self, *exc):
+        self.server.should_exit = True
+        self.thread.join(timeout=5)
+
+
+@pytest.fixture(scope="module")
+def server():
+    with FakeLLMServer() as srv:
+        yield srv
+
+
+@pytest.fixture
+def fresh(server):
+    server.requests.clear()
+    server.headers.clear()
+    server.script = [good()]
+    return server
+
+
+def state(bits=WOOD_STONE) -> State:
+    return State(bits, (OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]), (SUCCESS, NONE))
+
+
+def ollama_backend(port: int, **settings) -> LLMBackend:
+    client = OllamaClient(ClientSettings(host=f"http://127.0.0.1:{port}", seed=7, num_predict=99))
+    return LLMBackend(SPEC, client, LLMSettings(**{"timeout_s": 2.0, **settings}))
+
+
+def test_ollama_good_reply_with_schema_options_and_tags(fresh):
+    backend = ollama_backend(fresh.port)
+    (dec,) = backend.decide([state()])
+    assert dec.source == SOURCE_LLM and dec.options == (OPT["CRAFT_PICKAXE"],) * 2
+    assert dec.reasoning == "wood and stone are had"
+    req = fresh.requests[0]
+    assert req["model"] == "qwen2.5:7b" and req["stream"] is False
+    assert req["options"]["seed"] == 7 and req["options"]["num_predict"] == 99
+    enum = req["format"]["properties"]["agent_0_option"]["enum"]
+    assert enum == [o.name for o in SPEC.options]  # options as enums, one per agent
+    assert req["keep_alive"] == "10m"
+    assert backend.client.models() == ["qwen2.5:7b"]
+
+
+@pytest.mark.parametrize(
+    "first",
+    [
+        '{"dag_check": "oops", "agent_0_option": ',
+        good("FORGE_EXCALIBUR", "IDLE"),
+        good("MINE_IRON", "IDLE"),
+    ],
+    ids=["malformed-json", "wrong-name", "infeasible"],
+)
+def test_ollama_bad_reply_is_repaired(fresh, first):
+    fresh.script = [first, good()]
+    backend = ollama_backend(fresh.port)
+    (dec,) = backend.decide([state()])
+    assert dec.source == SOURCE_LLM and backend.counters["repaired"] == 1
+    assert "invalid" in fresh.requests[1]["messages"][-1]["content"]
+
+
+def test_ollama_slow_reply_times_out_and_falls_back(fresh):
+    fresh.script = [("slow", 3.0, good())]
+    backend = ollama_backend(fresh.port, timeout_s=0.5)
+    t0 = time.monotonic()
+    (dec,) = backend.decide([state()])
+    assert time.monotonic() - t0 < 2.5  # the timeout, not the server, ended the wait
+    assert dec.source == SOURCE_FALLBACK and backend.counters["backend_errors"] == 1
+    assert "Timeout" in backend.drain_records()[-1].error
+
+
+def test_ollama_500_counts_toward_the_breaker(fresh):
+    fresh.script = ["500"]
+    backend = ollama_backend(fresh.port, breaker_failures=2, breaker_cooldown_s=60)
+    for bits in (WOOD_STONE, 0, 1):
+        (dec,) = backend.decide([state(bits)])
+        assert dec.source == SOURCE_FALLBACK
+    assert len(fresh.requests) == 2 and backend.breaker.state == "open"
+    assert "HTTP 500" in backend.drain_records()[0].error
+
+
+def test_ollama_connection_refused_falls_back():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again: nothing listens there
+    backend = ollama_backend(port)
+    (dec,) = backend.decide([state()])
+    assert dec.source == SOURCE_FALLBACK
+    assert "unreachable" in backend.drain_records()[-1].error
+
+
+def test_breaker_closes_again_when_the_server_recovers(fresh):
+    fresh.script = ["500", "500", good()]
+    backend = ollama_backend(fresh.port, breaker_failures=2, breaker_cooldown_s=0.2)
+    backend.decide([state(0)])
+    backend.decide([state(1)])
+    assert backend.breaker.state == "open"
+    time.sleep(0.25)
+    (dec,) = backend.decide([state()])
+    assert dec.source == SOURCE_LLM and backend.breaker.state == "closed"
+
+
+def test_openai_compatible_endpoint_sends_the_key_but_never_records_it(fresh, monkeypatch):
+    monkeypatch.setenv("DAGCRAFT_TEST_KEY", SECRET)
+    client = OpenAIClient(ClientSettings(base_url=f"http://127.0.0.1:{fresh.port}/v1",
+                                         api_key_env="DAGCRAFT_TEST_KEY", model="gemini-2.0-flash"))  # fmt: skip
+    fresh.script = ["500", good()]
+    backend = LLMBackend(SPEC, client, LLMSettings(timeout_s=2.0))
+    assert backend.decide([state()])[0].source == SOURCE_FALLBACK
+    (dec,) = backend.decide([state()])
+    assert dec.source == SOURCE_LLM
+    assert fresh.headers[-1]["authorization"] == f"Bearer {SECRET}"
+    body = fresh.requests[-1]
+    assert body["model"] == "gemini-2.0-flash"
+    assert body["response_format"]["json_schema"]["schema"]["required"][-1] == "agent_1_option"
+    recorded = json.dumps([r.__dict__ for r in backend.drain_records()])
+    assert SECRET not in recorded
