@@ -20,6 +20,11 @@ def _world_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _tensorboard_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--tensorboard", type=Path, default=None, metavar="DIR",
+                   help="also write the training statistics as TensorBoard event files to DIR")  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dagcraft", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -57,6 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", type=Path, default=None, help="override the run directory")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _tensorboard_arg(p)
 
     p = sub.add_parser(
         "up", help="run the services (router, monitor, commander, learner, sims) as processes"
@@ -79,6 +85,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--restart", choices=["no", "on-failure"], default="no", help="restart crashed services"
     )
+    p.add_argument("--metrics-host", default="127.0.0.1",
+                   help="address of the /metrics servers and the dashboard")  # fmt: skip
+    p.add_argument("--metrics-port", type=int, default=None,
+                   help="first of the services' /metrics ports (monitor P, commander P+1, learner "
+                        "P+2, sim-i P+3+i; default 9100; 0: free ports; negative: none)")  # fmt: skip
+    p.add_argument("--dashboard-port", type=int, default=None,
+                   help="the monitor's dashboard (default 9180; negative: none)")  # fmt: skip
+    _tensorboard_arg(p)
+
+    p = sub.add_parser("dashboard", help="the dashboard of a recording (an MCAP file)")
+    p.add_argument("file", type=Path, help="an indexed .mcap file (recover a crashed one first)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=9180)
+    p.add_argument("--speed", type=float, default=0.0,
+                   help="replay at the recorded pace times this (0: load it all at once)")  # fmt: skip
 
     p = sub.add_parser("mcap", help="inspect or repair recordings")
     msub = p.add_subparsers(dest="mcap", required=True)
@@ -222,7 +243,21 @@ def _dispatch(args: argparse.Namespace) -> int:
             max_policy_lag=args.max_policy_lag, commander_timeout_s=args.commander_timeout_s,
             resume=args.resume,
         )  # fmt: skip
+        cfg = dataclasses.replace(
+            cfg, metrics_host=args.metrics_host, metrics_port=args.metrics_port,
+            dashboard_port=args.dashboard_port,
+            tensorboard=str(args.tensorboard) if args.tensorboard else None,
+        )  # fmt: skip
         return up(cfg, connect=args.connect, restart=args.restart)
+
+    if args.command == "dashboard":
+        from dagcraft.services.monitor.dashboard import serve_recording
+
+        try:
+            return serve_recording(args.file, host=args.host, port=args.port, speed=args.speed)
+        except (ValueError, OSError) as exc:  # no file, not indexed, port taken
+            log.error("dashboard: %s", exc)
+            return 1
 
     if args.command == "mcap":
         from dagcraft.services.monitor.recorder import info, recover
@@ -255,7 +290,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         cfg = _overrides(load_config(args.config), args)
         if args.total_steps is not None:
             cfg.total_steps = args.total_steps
-        trainer = train(cfg, resume=args.resume, progress=not args.no_progress)
+        trainer = train(cfg, resume=args.resume, progress=not args.no_progress,
+                        tensorboard=args.tensorboard)  # fmt: skip
         s = trainer.history[-1] if trainer.history else None
         log.info("done: %d updates, %d env steps, %.0f s; checkpoint %s", trainer.learner.updates,
                  trainer.worker.env_steps, trainer.wall_s, trainer.checkpoint_path)  # fmt: skip

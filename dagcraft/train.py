@@ -168,10 +168,12 @@ def train(
     max_updates: int | None = None,
     callback: Callable[[Trainer, dict], bool | None] | None = None,
     setup: Callable[[Trainer], None] | None = None,
+    tensorboard: str | Path | None = None,
 ) -> Trainer:
     """Train until ``cfg.total_steps`` env steps (or ``max_updates``, or the callback returns
     True). Writes ``stats.jsonl`` and checkpoints under the run directory. ``setup`` sees the
-    wired trainer before the first update (the experiment runner hooks its MCAP recording in)."""
+    wired trainer before the first update (the experiment runner hooks its MCAP recording in).
+    ``tensorboard``: also write every update's statistics as TensorBoard scalars there."""
     trainer = build_trainer(cfg)
     if setup is not None:
         setup(trainer)
@@ -184,6 +186,11 @@ def train(
                  trainer.worker.env_steps)  # fmt: skip
     trainer.run_dir.mkdir(parents=True, exist_ok=True)
     stats_file = (trainer.run_dir / "stats.jsonl").open("a" if resume else "w")
+    board = None
+    if tensorboard is not None:
+        from dagcraft.metrics import TensorBoardLogger
+
+        board = TensorBoardLogger(tensorboard)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -197,6 +204,8 @@ def train(
             s = trainer.step()
             done_updates += 1
             stats_file.write(json.dumps(s) + "\n")
+            if board is not None:
+                board.log(s)
             if bar is not None:
                 bar.update(trainer.worker.env_steps - before)
             if s["update"] % cfg.log_every == 0:
@@ -215,6 +224,8 @@ def train(
                 break
     finally:
         stats_file.close()
+        if board is not None:
+            board.close()
         if bar is not None:
             bar.close()
     trainer.save()

@@ -21,6 +21,7 @@ import torch
 
 from dagcraft import codec, topics
 from dagcraft.bus import warn_once
+from dagcraft.metrics import TensorBoardLogger
 from dagcraft.proto import pb
 from dagcraft.service import ServiceConfig, ServiceContext, run_service, service_entry
 from dagcraft.services.learner.mappo import MAPPOLearner
@@ -123,6 +124,7 @@ class LearnerService:
                                                episode_length=spec.episode_length))  # fmt: skip
         ctx.state = pb.Heartbeat.STATE_RUNNING
         stats_file = (self.cfg.directory / "stats.jsonl").open("a")
+        board = TensorBoardLogger(self.cfg.tensorboard) if self.cfg.tensorboard else None
         try:
             while not ctx.stop.is_set() and self.env_steps < self.tc.total_steps:
                 parts = self._wait_for_shards()
@@ -150,6 +152,8 @@ class LearnerService:
                     codec.stats_to_msg(stats, spec, run_id=self.cfg.run_id, sender=ctx.name),
                 )
                 stats_file.write(json.dumps(stats) + "\n")
+                if board is not None:
+                    board.log(stats)
                 stats_file.flush()
                 ctx.count("updates")
                 if stats["update"] % self.tc.log_every == 0:
@@ -160,6 +164,8 @@ class LearnerService:
                     self.save()
         finally:
             stats_file.close()
+            if board is not None:
+                board.close()
             self.save()
         if self.env_steps >= self.tc.total_steps:
             log.info(
