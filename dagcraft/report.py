@@ -419,6 +419,8 @@ def draw_figures(
         ax.set_title(s, fontsize=9)
         ax.set_ylim(-0.02, 1.02)
         _steps_axis(ax)
+        if k < len(subtasks) - cols:
+            ax.set_xlabel("")  # shared x: only the bottom row says what it is
     for k in range(len(subtasks), rows * cols):
         axes[k // cols][k % cols].axis("off")
     axes[0][0].legend(fontsize=7, loc="lower right")
