@@ -170,7 +170,7 @@ def up(cfg: ServiceConfig, *, connect: str | None = None, ready_timeout_s: float
                         return 0  # it stopped on the learner's STOP
                     if restart == "on-failure" and rc != 0:
                         log.warning("%s exited with %s; restarting it", m.name, rc)
-                        procs[m.name] = _spawn(m, token)
+                        procs[m.name] = _spawn(_restarted(m, cfg), token)
                         continue
                     log.error("%s exited unexpectedly (exit code %s); stopping the run", m.name, rc)
                     return 1
@@ -179,6 +179,16 @@ def up(cfg: ServiceConfig, *, connect: str | None = None, ready_timeout_s: float
             return 130
         finally:
             _stop_all(procs)
+
+
+def _restarted(m: Member, cfg: ServiceConfig) -> Member:
+    """How a crashed service comes back: the learner resumes from its checkpoint when it has
+    one (same policy version line; the sims fetch the current weights it republishes), the
+    others start as they did (a monitor opens the next MCAP segment by itself)."""
+    ckpt = cfg.directory / "learner-checkpoint.pt"
+    if m.name == "learner" and "--resume" not in m.args and ckpt.exists():
+        return dataclasses.replace(m, args=[*m.args, "--resume"])
+    return m
 
 
 def _wait_exit(proc: subprocess.Popen, timeout_s: float) -> int | None:

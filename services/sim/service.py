@@ -47,6 +47,8 @@ class SimService:
         self.sent_at: dict[int, float] = {}  # request id -> wall time it was published
         self._policy_lock = threading.Lock()
         self._policy: tuple[int, dict] | None = None
+        self._learner_seq = 0  # Header.seq of the last policy: a smaller one = a new learner
+        self._resync: int | None = None  # the restarted learner's version, to re-sync the lag
         self.policy_event = threading.Event()
         self.fallbacks = 0
         ctx.bus.subscribe(ctx.key(topics.POLICY), self._on_policy)
@@ -64,7 +66,14 @@ class SimService:
             warn_once(log, (self.ctx.name, key, "policy"), "rejected policy weights: %s", exc)
             return
         with self._policy_lock:
-            if self._policy is None or msg.version > self._policy[0]:
+            restarted = msg.header.seq < self._learner_seq  # its process-wide counter restarted
+            self._learner_seq = msg.header.seq
+            if restarted:
+                # a learner that came back from its checkpoint: its version line is the truth
+                # and the rollouts sent to the dead one are lost, so the lag count restarts
+                self._policy = (int(msg.version), weights)
+                self._resync = int(msg.version)
+            elif self._policy is None or msg.version > self._policy[0]:
                 self._policy = (int(msg.version), weights)
         self.policy_event.set()
 
@@ -178,6 +187,9 @@ class SimService:
         sent = 0
         while not ctx.stop.is_set():
             self._take_policy()
+            if self._resync is not None:
+                log.info("learner restarted at policy v%d: re-joining", self._resync)
+                base, sent, self._resync = None, 0, None
             if base is None:
                 base = self.worker.policy_version
             # stay within max_policy_lag versions of the learner
@@ -187,6 +199,8 @@ class SimService:
             ):
                 self.policy_event.clear()
                 self._take_policy()
+                if self._resync is not None:
+                    break
                 if self.worker.policy_version >= base + sent - self.cfg.max_policy_lag:
                     break
                 self.policy_event.wait(0.1)
