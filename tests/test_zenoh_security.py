@@ -10,8 +10,11 @@ sim's own topics still flow; a client that does not trust the CA cannot connect.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
+import ipaddress
 import json
+import os
 import secrets
 import shutil
 import subprocess
@@ -154,3 +157,50 @@ def test_a_client_without_the_ca_cannot_connect(pki: Path, router: str, tmp_path
                               "link": {"tls": {"root_ca_certificate": str(other / "ca.pem")}}}}  # fmt: skip
     with pytest.raises(ConnectionError):
         _client(pki, router, "sim", timeout_ms=1500, override=override).close()
+
+
+# ---- every listener of a service binds 127.0.0.1 unless configured -------------------------------
+
+
+def _listening_addresses() -> set[tuple[str, int]]:
+    """(address, port) of this process's listening TCP sockets (from /proc)."""
+    inodes = set()
+    for fd in Path("/proc/self/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    out = set()
+    for table, width in (("tcp", 8), ("tcp6", 32)):
+        for line in Path(f"/proc/self/net/{table}").read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == "0A" and f[9] in inodes:  # LISTEN, ours
+                hexaddr, hexport = f[1].split(":")
+                raw, port = bytes.fromhex(hexaddr), int(hexport, 16)
+                if width == 8:
+                    out.add((".".join(str(b) for b in raw[::-1]), port))
+                else:
+                    words = b"".join(raw[i : i + 4][::-1] for i in range(0, 16, 4))
+                    out.add((ipaddress.IPv6Address(words).compressed, port))
+    return out
+
+
+def test_every_listener_binds_loopback_by_default(tmp_path: Path) -> None:
+    from dagcraft.bus import Router
+    from dagcraft.service import ServiceConfig, ServiceContext
+
+    before = _listening_addresses()
+    names = {f.name for f in dataclasses.fields(ServiceConfig)}
+    extra = {"metrics_port": 0} if "metrics_port" in names else {}  # a metrics server, default host
+    with Router() as router, Bus.connect(router.endpoint, mode="peer") as peer:
+        cfg = ServiceConfig(connect=router.endpoint, run_dir=str(tmp_path), **extra)
+        ctx = ServiceContext("sim-0", cfg)
+        try:
+            opened = _listening_addresses() - before  # router, peer, metrics server
+            assert len(opened) >= 2, opened
+            assert {addr for addr, _ in opened} <= {"127.0.0.1", "::1"}, opened
+        finally:
+            ctx.close()
+        assert peer is not None
