@@ -1,0 +1,121 @@
+"""``dagcraft finetune dataset|train|eval|export``: argument parsing only; each command calls a
+typed function of ``dagcraft.finetune``. Registered by ``dagcraft/cli.py`` via
+:func:`add_parser`; ``python -m dagcraft.finetune.cli`` runs it standalone."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger("dagcraft.finetune")
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``finetune`` command (and its subcommands) to a ``dagcraft`` subparsers object."""
+    p = subparsers.add_parser("finetune", help="the commander's LoRA/QLoRA fine-tuning (6.9)")
+    p.set_defaults(handler=run)
+    fsub = p.add_subparsers(dest="finetune", required=True)
+
+    q = fsub.add_parser("dataset", help="build the oracle-labelled ChatML dataset (JSONL)")
+    q.add_argument("--world", type=Path, default=None, help="world spec (default: thesis)")
+    q.add_argument("--out", type=Path, default=Path("data"), help="output folder")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--n", type=int, default=1200, help="examples before split/duplication")
+
+    q = fsub.add_parser("train", help="LoRA/QLoRA SFT with TRL from a preset YAML")
+    q.add_argument("--config", required=True,
+                   help="finetune/configs/<preset>.yaml or a preset name (tiny, smollm2-cpu, ...)")  # fmt: skip
+    q.add_argument("--output-dir", default=None, help="override the config's output_dir")
+    q.add_argument("--max-steps", type=int, default=None, help="override max_steps")
+    q.add_argument("--no-progress", action="store_true", help="log lines instead of a bar")
+
+    q = fsub.add_parser("eval", help="exact-match, eval loss, token accuracy: base vs adapter")
+    q.add_argument("--adapter", type=Path, default=None, help="adapter folder (train's output)")
+    q.add_argument("--base", default=None,
+                   help="base model (default: the adapter's; smollm2, tiny or a path)")  # fmt: skip
+    q.add_argument("--data", type=Path, default=None,
+                   help="dataset folder with val.jsonl (default: the adapter's)")  # fmt: skip
+    q.add_argument("--limit", type=int, default=None, help="first N validation examples")
+    q.add_argument("--modes", default="constrained,greedy",
+                   help="comma list of decoding modes: constrained, greedy")  # fmt: skip
+    q.add_argument("--no-base", action="store_true", help="skip the base model")
+    q.add_argument("--out", type=Path, default=None, help="JSON report (default: beside adapter)")
+    q.add_argument("--threads", type=int, default=None, help="torch threads")
+
+    q = fsub.add_parser("export", help="merge the adapter into its base; write an Ollama Modelfile")
+    q.add_argument("--adapter", type=Path, required=True)
+    q.add_argument("--out", type=Path, required=True)
+    q.add_argument("--base", default=None, help="base model (default: the adapter's)")
+    q.add_argument("--dtype", choices=["float32", "bfloat16", "float16"], default="float32",
+                   help="weights of the merged model (bfloat16 halves the size)")  # fmt: skip
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.finetune == "dataset":
+        from dagcraft.finetune.dataset import DatasetConfig, make_dataset
+
+        report = make_dataset(args.world, args.out, DatasetConfig(n=args.n, seed=args.seed))
+        print(json.dumps(report, indent=2))
+        log.info("wrote %s/train.jsonl (%d), val.jsonl (%d), stats.json", args.out,
+                 report["train"]["examples"], report["val"]["examples"])  # fmt: skip
+        return 0
+
+    if args.finetune == "train":
+        from dagcraft.finetune.config import load_config
+        from dagcraft.finetune.train import train
+
+        cfg = load_config(args.config)
+        if args.output_dir:
+            cfg.output_dir = args.output_dir
+        if args.max_steps is not None:
+            cfg.max_steps = args.max_steps
+        out = train(cfg, progress=not args.no_progress)
+        print(json.dumps({k: v for k, v in out.items() if k != "config"}, indent=2))
+        return 0
+
+    if args.finetune == "eval":
+        from dagcraft.finetune.evaluate import evaluate, print_table
+
+        if args.adapter is None and args.base is None:
+            log.error("eval: give --adapter, --base, or both")
+            return 2
+        report = evaluate(
+            adapter=args.adapter, base=args.base, data=args.data, limit=args.limit,
+            modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
+            include_base=not args.no_base, out=args.out, threads=args.threads,
+        )  # fmt: skip
+        print_table(report)
+        return 0
+
+    if args.finetune == "export":
+        from dagcraft.finetune.export import export
+
+        print(
+            json.dumps(export(args.adapter, args.out, base=args.base, dtype=args.dtype), indent=2)
+        )
+        return 0
+    raise AssertionError(args.finetune)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from dagcraft.yamlpos import ConfigError
+
+    parser = argparse.ArgumentParser(prog="dagcraft")
+    add_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    try:
+        return run(args)
+    except ConfigError as exc:
+        log.error("%s", exc)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

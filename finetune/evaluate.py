@@ -1,0 +1,284 @@
+"""Evaluation of a commander model on the held-out examples (thesis 6.9.4): the base model and
+the adapter side by side.
+
+Per model and held-out example:
+
+- **eval loss and mean token accuracy** on the assistant reply only (teacher forcing; the same
+  quantities TRL logs: cross-entropy over the reply tokens and the share of reply tokens whose
+  argmax prediction is right);
+- **exact match**: the reply is parsed by the commander's own parser
+  (``replies.parse_assignment``, which also rejects DAG-infeasible options) and the options are
+  compared with the oracle's label, in two decoding modes:
+  ``greedy`` = plain ``generate()`` (what the thesis measured: a reply that does not parse is a
+  miss) and ``constrained`` = the commander's ``ConstrainedDecoder`` (always valid JSON naming
+  real options: what the hf backend does at run time).
+
+Results are split by phase, by whether the prompt had the synthetic failure prior (the
+"reflection prefix"), by SOA, and by whether the inventory appears in the training set at all.
+
+Cost: SmolLM2 prompts are ~650 tokens, ~5 s a forward pass on the shared 2 cores. The system
+prompt is the same for every example, so its KV cache is computed once per model and copied for
+each example's loss and greedy passes (the constrained decoder reads its prompt itself).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import time
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+
+from dagcraft.finetune.dataset import read_jsonl
+from dagcraft.finetune.train import ADAPTER_META, resolve_base
+from dagcraft.services.commander import prompts
+from dagcraft.services.commander.replies import ReplyError, parse_assignment
+from dagcraft.world import WorldSpec, load_world
+
+log = logging.getLogger("dagcraft.finetune")
+
+MODES = ("constrained", "greedy")
+
+
+def adapter_meta(adapter: str | Path | None) -> dict:
+    """What ``train`` wrote beside the adapter (base model, config, figures); {} if absent."""
+    if adapter is None:
+        return {}
+    p = Path(adapter) / ADAPTER_META
+    return json.loads(p.read_text(encoding="utf-8")) if p.exists() else {}
+
+
+def default_data_dir(meta: dict) -> Path | None:
+    cfg = meta.get("config") or {}
+    if cfg.get("dataset_dir"):
+        return Path(cfg["dataset_dir"])
+    if cfg.get("output_dir") or cfg.get("name"):
+        return Path(cfg.get("output_dir") or Path("runs") / "finetune" / cfg["name"]) / "data"
+    return None
+
+
+def reply_segments(spec: WorldSpec, *, reflection: bool, text_tokens: int = 32):
+    """The constrained template of a reply: the same keys, in the same order, as the dataset's
+    replies (``prompts.reply_keys``); free text for reasoning keys, a choice of option names."""
+    from dagcraft.services.commander.hf import Segment
+
+    names = tuple(o.name + '"' for o in spec.options)
+    segs = []
+    for i, key in enumerate(prompts.reply_keys(spec, reflection=reflection)):
+        segs.append(Segment("literal", ("{" if i == 0 else ", ") + f'"{key}": "'))
+        if key.startswith("agent_"):
+            segs.append(Segment("choice", choices=names))
+        else:
+            segs.append(Segment("text", max_tokens=text_tokens))
+            segs.append(Segment("literal", '"'))
+    segs.append(Segment("literal", "}"))
+    return segs
+
+
+class _Scorer:
+    """One model's passes over the examples, sharing the system prompt's KV cache."""
+
+    def __init__(self, model, tok, spec: WorldSpec):
+        import torch
+
+        self.torch, self.model, self.tok, self.spec = torch, model, tok, spec
+        self.eos = [i for i in {tok.eos_token_id, tok.convert_tokens_to_ids("<|im_end|>")}
+                    if isinstance(i, int) and i >= 0]  # fmt: skip
+        sys_msgs = [{"role": "system", "content": prompts.system_prompt(spec)}]
+        self.prefix = self._ids(self.tok.apply_chat_template(sys_msgs, tokenize=True))
+        with torch.no_grad():
+            self.prefix_cache = model(
+                input_ids=torch.tensor([self.prefix]), use_cache=True
+            ).past_key_values
+        self._decoder = None
+
+    @staticmethod
+    def _ids(out) -> list[int]:
+        if isinstance(out, dict) or hasattr(out, "input_ids"):
+            out = out["input_ids"]
+        return list(out)
+
+    def _split(self, ids: list[int]):
+        """(cache copy, the ids after the cached prefix) or (None, ids) if it is no prefix."""
+        n = len(self.prefix)
+        if ids[:n] == self.prefix and len(ids) > n:
+            return copy.deepcopy(self.prefix_cache), ids[n:]
+        return None, ids
+
+    def loss(self, messages: list[dict]) -> tuple[float, int, int]:
+        """(summed cross-entropy, correct argmax tokens, reply tokens) over the reply turn."""
+        torch = self.torch
+        prompt = self._ids(self.tok.apply_chat_template(messages[:-1], tokenize=True,
+                                                        add_generation_prompt=True))  # fmt: skip
+        full = self._ids(self.tok.apply_chat_template(messages, tokenize=True))
+        if full[: len(prompt)] != prompt:
+            raise ValueError("the chat template does not extend the prompt with the reply")
+        cache, rest = self._split(full)
+        start = len(prompt) - (len(full) - len(rest))  # first reply token, within `rest`
+        with torch.no_grad():
+            logits = self.model(
+                input_ids=torch.tensor([rest]), past_key_values=cache, use_cache=cache is not None
+            ).logits[0]
+        target = torch.tensor(rest[start:])
+        pred_logits = logits[start - 1 : len(rest) - 1].float()
+        ce = torch.nn.functional.cross_entropy(pred_logits, target, reduction="sum")
+        correct = int((pred_logits.argmax(-1) == target).sum())
+        return float(ce), correct, len(target)
+
+    def greedy(self, messages: list[dict], max_new_tokens: int = 128) -> str:
+        torch = self.torch
+        ids = self._ids(self.tok.apply_chat_template(messages[:-1], tokenize=True,
+                                                     add_generation_prompt=True))  # fmt: skip
+        cache, _ = self._split(ids)
+        with torch.no_grad():
+            out = self.model.generate(
+                input_ids=torch.tensor([ids]), attention_mask=torch.ones(1, len(ids), dtype=torch.long),
+                past_key_values=cache, max_new_tokens=max_new_tokens, do_sample=False,
+                eos_token_id=self.eos, pad_token_id=self.tok.pad_token_id or self.eos[0],
+            )  # fmt: skip
+        return self.tok.decode(out[0, len(ids) :], skip_special_tokens=True)
+
+    def constrained(self, messages: list[dict], reflection: bool) -> str:
+        from dagcraft.services.commander.hf import ConstrainedDecoder
+
+        if self._decoder is None:
+            self._decoder = ConstrainedDecoder(self.model, self.tok)
+        return self._decoder.render(messages[:-1], reply_segments(self.spec, reflection=reflection))
+
+
+def _match(spec: WorldSpec, text: str, meta: dict) -> tuple[bool, str]:
+    """(exact match, outcome): outcome is 'ok', 'wrong' or the parser's complaint."""
+    try:
+        parsed = parse_assignment(text, spec, int(meta["bits"]))
+    except ReplyError as exc:
+        return False, f"invalid: {exc}"
+    return list(parsed.options) == list(meta["label"]), "ok" if list(parsed.options) == list(
+        meta["label"]
+    ) else "wrong"
+
+
+def score_model(model, tok, spec: WorldSpec, records: Sequence[dict], train_bits: set[int],
+                modes: Sequence[str], label: str = "") -> dict:  # fmt: skip
+    """Every metric for one model over ``records`` (dataset lines with their meta)."""
+    from tqdm import tqdm
+
+    scorer = _Scorer(model, tok, spec)
+    ce_sum = correct = tokens = 0.0
+    rows = []
+    groups: dict[str, dict[str, list[bool]]] = {m: defaultdict(list) for m in modes}
+    t0 = time.perf_counter()
+    for rec in tqdm(records, desc=f"eval {label}".strip(), leave=False):
+        meta, msgs = rec["meta"], rec["messages"]
+        ce, ok_tok, n_tok = scorer.loss(msgs)
+        ce_sum, correct, tokens = ce_sum + ce, correct + ok_tok, tokens + n_tok
+        row = {"bits": meta["bits"], "phase": meta["phase"], "label": meta["label"],
+               "prior": meta["prior"], "soa": meta["soa"], "loss": ce / max(n_tok, 1)}  # fmt: skip
+        keys = [
+            "all", f"phase {meta['phase']}",
+            "with reflection prefix" if meta["prior"] else "without reflection prefix",
+            "soa" if meta["soa"] else "no soa",
+            "inventory seen in train" if meta["bits"] in train_bits else "inventory unseen in train",
+        ]  # fmt: skip
+        for mode in modes:
+            if mode == "greedy":
+                text = scorer.greedy(msgs)
+            else:
+                text = scorer.constrained(msgs, bool(meta["reflection_prompt"]))
+            hit, outcome = _match(spec, text, meta)
+            row[mode] = {"reply": text, "match": hit, "outcome": outcome}
+            for k in keys:
+                groups[mode][k].append(hit)
+        rows.append(row)
+    exact = {
+        mode: {k: {"n": len(v), "exact_match": round(sum(v) / len(v), 4)} for k, v in sorted(
+            g.items(), key=lambda kv: (kv[0] != "all", kv[0]))}
+        for mode, g in groups.items()
+    }  # fmt: skip
+    invalid = {
+        mode: sum(1 for r in rows if r[mode]["outcome"].startswith("invalid")) for mode in modes
+    }
+    return {
+        "n": len(records),
+        "eval_loss": round(ce_sum / max(tokens, 1), 5),
+        "mean_token_accuracy": round(correct / max(tokens, 1), 5),
+        "exact_match": exact,
+        "invalid_replies": invalid,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "examples": rows,
+    }
+
+
+def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
+             data: str | Path | None = None, limit: int | None = None,
+             modes: Sequence[str] = MODES, include_base: bool = True,
+             out: str | Path | None = None, threads: int | None = None) -> dict:  # fmt: skip
+    """Score the base model and/or the adapter on ``val.jsonl``; write and return the report."""
+    import torch
+
+    from dagcraft.services.commander.hf import load_model
+
+    for m in modes:
+        if m not in MODES:
+            raise ValueError(f"unknown decoding mode {m!r} (allowed: {', '.join(MODES)})")
+    if threads:
+        torch.set_num_threads(threads)
+    meta = adapter_meta(adapter)
+    base = base or meta.get("base_model") or "smollm2"
+    cfg = meta.get("config") or {}
+    data_dir = Path(data) if data else default_data_dir(meta)
+    if data_dir is None or not (data_dir / "val.jsonl").exists():
+        raise FileNotFoundError(f"no val.jsonl under {data_dir}: pass --data")
+    spec = load_world(cfg.get("world"))
+    records = (
+        read_jsonl(data_dir / "val.jsonl")[:limit] if limit else read_jsonl(data_dir / "val.jsonl")
+    )
+    train_bits = {r["meta"]["bits"] for r in read_jsonl(data_dir / "train.jsonl")} if (
+        data_dir / "train.jsonl").exists() else set()  # fmt: skip
+    path = resolve_base(base)
+    report: dict = {"base_model": base, "adapter": str(adapter) if adapter else None,
+                    "data": str(data_dir), "n": len(records), "modes": list(modes), "models": {}}  # fmt: skip
+    runs = ([("base", None)] if include_base or adapter is None else []) + (
+        [("adapter", adapter)] if adapter else []
+    )
+    for name, ad in runs:
+        model, tok = load_model(path, adapter=str(ad) if ad else None)
+        log.info("eval %s (%s%s) on %d examples", name, base, f" + {ad}" if ad else "",
+                 len(records))  # fmt: skip
+        report["models"][name] = score_model(model, tok, spec, records, train_bits, modes, name)
+        del model
+    target = Path(out) if out else (Path(adapter) if adapter else data_dir) / "eval.json"
+    target.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    report["written_to"] = str(target)
+    return report
+
+
+def table(report: dict) -> str:
+    """Base and adapter side by side: losses, token accuracy, exact match per split and mode."""
+    names = list(report["models"])
+    res = report["models"]
+    lines = [f"{'metric':<56}" + "".join(f"{n:>12}" for n in names)]
+
+    def row(label: str, values: list) -> None:
+        lines.append(f"{label:<56}" + "".join(f"{v:>12}" for v in values))
+
+    row("eval loss (reply tokens)", [f"{res[n]['eval_loss']:.4f}" for n in names])
+    row("mean token accuracy", [f"{res[n]['mean_token_accuracy']:.2%}" for n in names])
+    for mode in report["modes"]:
+        row(f"invalid replies ({mode})", [res[n]["invalid_replies"][mode] for n in names])
+        keys = list(res[names[0]]["exact_match"][mode])
+        for k in keys:
+            cells = []
+            for n in names:
+                g = res[n]["exact_match"][mode].get(k)
+                cells.append(f"{g['exact_match']:.1%}" if g else "-")
+            n_k = res[names[0]]["exact_match"][mode][k]["n"]
+            row(f"exact match {mode}: {k} (n={n_k})", cells)
+    return "\n".join(lines)
+
+
+def print_table(report: dict) -> None:
+    print(table(report))
+    if report.get("written_to"):
+        print(f"report: {report['written_to']}")

@@ -1,0 +1,291 @@
+"""The fine-tuning pipeline (finetune/): dataset, config, masking, a tiny training run, loading
+the adapter into the commander's hf backend, export, and evaluation. Everything on the tiny
+random model (finetune/tiny.py), one torch thread."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("trl")
+
+from dagcraft.finetune import dataset as ds  # noqa: E402
+from dagcraft.finetune.config import ConfigError, config_from_text, load_config  # noqa: E402
+from dagcraft.services.commander import prompts  # noqa: E402
+from dagcraft.services.commander.oracle import oracle_plan  # noqa: E402
+from dagcraft.services.commander.replies import parse_assignment  # noqa: E402
+from dagcraft.world import load_world  # noqa: E402
+
+CONFIGS = Path(__file__).resolve().parents[1] / "finetune" / "configs"
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return load_world()
+
+
+@pytest.fixture(scope="module")
+def default_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data")
+    report = ds.make_dataset(None, out, ds.DatasetConfig())
+    return out, report
+
+
+# ---- dataset ------------------------------------------------------------------------------------
+
+
+def test_dataset_counts_and_determinism(default_data, tmp_path):
+    out, report = default_data
+    assert report["raw"]["examples"] == 1200
+    assert report["train"]["examples"] == 2160 and report["val"]["examples"] == 120
+    assert len(ds.read_jsonl(out / "train.jsonl")) == 2160
+    assert len(ds.read_jsonl(out / "val.jsonl")) == 120
+    again = tmp_path / "again"
+    ds.make_dataset(None, again, ds.DatasetConfig())
+    for f in ("train.jsonl", "val.jsonl"):
+        assert (out / f).read_bytes() == (again / f).read_bytes()
+    other = tmp_path / "seed1"
+    ds.make_dataset(None, other, ds.DatasetConfig(seed=1))
+    assert (out / "val.jsonl").read_bytes() != (other / "val.jsonl").read_bytes()
+    # train is the 1,080 training examples twice; no validation example is among them
+    train = [json.dumps(r) for r in ds.read_jsonl(out / "train.jsonl")]
+    assert len(set(train)) <= 1080 and all(train.count(t) % 2 == 0 for t in set(train[:50]))
+    assert json.loads((out / "stats.json").read_text())["val"]["examples"] == 120
+
+
+def test_phases_balanced_and_derived(spec, default_data):
+    _, report = default_data
+    by_phase = ds.phases(spec)
+    assert len(by_phase) == 6 and all(by_phase.values())  # six for the default world
+    assert ds.n_phases(spec) == 6
+    assert sorted(b for v in by_phase.values() for b in v) == ds.reachable_states(spec)
+    assert report["raw"]["per_phase"] == {str(p): 200 for p in range(6)}
+    assert 0 in ds.reachable_states(spec)
+    # nothing unreachable: pickaxe without wood, say
+    assert spec.bits(["pickaxe"]) not in ds.reachable_states(spec)
+
+
+def test_soa_and_reflection_rates(spec, tmp_path):
+    raw = ds.build_examples(spec, ds.DatasetConfig(n=3000, seed=3))
+    nonempty = sum(e.source_bits != 0 for e in raw) / len(raw)
+    soa = sum(e.soa for e in raw) / len(raw)
+    prior = sum(e.prior for e in raw) / len(raw)
+    assert abs(soa - 0.1 * nonempty) < 0.02, soa
+    assert abs(prior - 0.4) < 0.03, prior
+    for e in raw:
+        if e.soa:  # exactly one held item zeroed
+            gone = e.source_bits & ~e.bits
+            assert e.bits & ~e.source_bits == 0 and gone and gone & (gone - 1) == 0
+        else:
+            assert e.bits == e.source_bits
+        if e.prior:
+            assert e.reflection_prompt and all(t == ds.STALE for t in e.triggers)
+            assert e.messages[1]["content"].startswith("You previously chose ")
+            assert '"reflection"' in e.messages[2]["content"]
+
+
+def test_labels_are_the_oracles(spec, default_data):
+    out, _ = default_data
+    rows = ds.read_jsonl(out / "val.jsonl") + ds.read_jsonl(out / "train.jsonl")[:300]
+    assert any(r["meta"]["soa"] for r in rows) and any(not r["meta"]["soa"] for r in rows)
+    for r in rows:
+        m, (system, user, assistant) = r["meta"], r["messages"]
+        assert [system["role"], user["role"], assistant["role"]] == ["system", "user", "assistant"]
+        # the label is the oracle's plan for the inventory the prompt shows (corrupted by SOA)
+        assert tuple(m["label"]) == oracle_plan(spec, m["bits"])
+        if not m["soa"]:
+            assert tuple(m["label"]) == oracle_plan(spec, m["source_bits"])
+        assert parse_assignment(assistant["content"], spec, m["bits"]).options == tuple(m["label"])
+        assert system["content"] == prompts.system_prompt(spec)
+        assert f"Inventory: {prompts.inventory_text(spec, m['bits'])}" in user["content"]
+        # the exact run-time text (prompts.messages) for the same state
+        state = prompts.PromptState(m["bits"], tuple(m["options"]), tuple(m["triggers"]))
+        prior = user["content"].split("\n\n", 1)[0] if m["prior"] else None
+        expect = prompts.messages(spec, state, reflection=m["reflection_prompt"],
+                                  stale_steps=150, prior=prior)  # fmt: skip
+        assert expect == [system, user]
+
+
+# ---- config -------------------------------------------------------------------------------------
+
+
+def test_presets_load_and_table6():
+    q = load_config(CONFIGS / "qwen2.5-7b-qlora.yaml")
+    assert q.base_model == "Qwen/Qwen2.5-7B-Instruct"
+    assert (q.load_in_4bit, q.bnb_4bit_quant_type, q.bnb_4bit_use_double_quant) == (
+        True,
+        "nf4",
+        True,
+    )
+    assert q.bnb_4bit_compute_dtype == "bfloat16"
+    assert (q.lora_r, q.lora_alpha, q.lora_dropout) == (16, 32, 0.05)
+    assert set(q.target_modules) == {"q_proj", "k_proj", "v_proj", "o_proj", "gate_proj",
+                                     "up_proj", "down_proj"}  # fmt: skip
+    assert (q.num_train_epochs, q.per_device_train_batch_size, q.gradient_accumulation_steps) == (
+        1,
+        1,
+        8,
+    )
+    assert (q.learning_rate, q.lr_scheduler_type, q.warmup_ratio) == (2e-4, "cosine", 0.1)
+    assert (q.optim, q.max_length, q.gradient_checkpointing) == ("paged_adamw_8bit", 1024, True)
+    assert load_config("tiny").base_model == "tiny"  # by preset name too
+    assert load_config(CONFIGS / "smollm2-cpu.yaml").base_model == "smollm2"
+
+
+def test_config_errors_name_file_line_and_key():
+    with pytest.raises(ConfigError, match=r"cfg\.yaml:2: lora_rank: unknown key"):
+        config_from_text("name: x\nlora_rank: 8\n", "cfg.yaml")
+    with pytest.raises(ConfigError, match=r"cfg\.yaml:1: lora_r: expected an integer"):
+        config_from_text("lora_r: big\n", "cfg.yaml")
+    with pytest.raises(ConfigError, match=r"cfg\.yaml:3: optim: must be one of"):
+        config_from_text("name: x\nlora_r: 4\noptim: lion\n", "cfg.yaml")
+    with pytest.raises(ConfigError, match=r"target_modules\[1\]: expected a string"):
+        config_from_text("target_modules: [q_proj, 3]\n", "cfg.yaml")
+
+
+# ---- training on the tiny model ------------------------------------------------------------------
+
+
+def _tiny_cfg(out: Path, **kw):
+    cfg = load_config(CONFIGS / "tiny.yaml")
+    cfg.output_dir = str(out)
+    for k, v in kw.items():
+        setattr(cfg, k, v)
+    return cfg
+
+
+def test_label_masking_covers_exactly_the_reply(tmp_path):
+    from dagcraft.finetune.train import build_trainer
+
+    trainer = build_trainer(_tiny_cfg(tmp_path, train_limit=6, eval_limit=2), progress=False)
+    tok = trainer.processing_class
+    rows = [trainer.train_dataset[i] for i in range(4)]
+    batch = trainer.data_collator(rows)
+    for i in range(len(rows)):
+        ids, labels = batch["input_ids"][i].tolist(), batch["labels"][i].tolist()
+        kept = [k for k, lab in enumerate(labels) if lab != -100]
+        assert kept == list(range(kept[0], kept[-1] + 1))  # one block
+        assert all(labels[k] == ids[k] for k in kept)
+        # everything before it is the prompt, exactly as the chat template renders it
+        src = json.loads(json.dumps(trainer.train_dataset[i]))
+        prompt = tok.apply_chat_template(src["prompt"], tokenize=True, add_generation_prompt=True)
+        prompt = prompt["input_ids"] if hasattr(prompt, "keys") else prompt
+        assert ids[: kept[0]] == list(prompt)
+        reply = src["completion"][0]["content"]
+        assert tok.decode([ids[k] for k in kept]).rstrip("\n") == reply + "<|im_end|>"
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    from dagcraft.finetune.train import train
+
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("tiny-run")
+    return train(_tiny_cfg(out), progress=False), out
+
+
+def test_tiny_training_saves_an_adapter_the_backend_loads(tiny_run, spec):
+    from dagcraft.finetune.evaluate import reply_segments
+    from dagcraft.finetune.train import tiny_model_dir
+    from dagcraft.services.commander import hf
+
+    metrics, out = tiny_run
+    adapter = out / "adapter"
+    assert metrics["steps"] == 2 and (adapter / "adapter_model.safetensors").exists()
+    assert json.loads((adapter / "finetune.json").read_text())["base_model"] == "tiny"
+    logged = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert any("loss" in r and "mean_token_accuracy" in r for r in logged)
+    assert any("eval_loss" in r for r in logged)
+    assert list((out / "tensorboard").glob("events.out.tfevents.*"))
+    model, tok = hf.load_model(str(tiny_model_dir()), adapter=str(adapter))
+    assert any(torch.count_nonzero(p) for n, p in model.named_parameters() if "lora_B" in n)
+    state = prompts.PromptState(spec.bits(["wood"]), (0, 1), (ds.SUCCESS, ds.NONE))
+    msgs = prompts.messages(spec, state, reflection=True, stale_steps=150)
+    text = hf.ConstrainedDecoder(model, tok).render(msgs, reply_segments(spec, reflection=False))
+    reply = json.loads(text)
+    names = {o.name for o in spec.options}
+    assert reply["agent_0_option"] in names and reply["agent_1_option"] in names
+
+
+def test_export_merges_into_a_loadable_model(tiny_run, tmp_path):
+    from transformers import AutoModelForCausalLM
+
+    from dagcraft.finetune.export import export
+    from dagcraft.finetune.train import tiny_model_dir
+    from dagcraft.services.commander import hf
+
+    _, out = tiny_run
+    info = export(out / "adapter", tmp_path / "merged")
+    merged_dir = Path(info["out"])
+    modelfile = (merged_dir / "Modelfile").read_text()
+    assert "FROM .\n" in modelfile and "<|im_start|>{{ .Role }}" in modelfile
+    assert 'PARAMETER stop "<|im_end|>"' in modelfile
+    assert (
+        list(merged_dir.glob("*.safetensors")) and not (merged_dir / "adapter_config.json").exists()
+    )
+    merged = AutoModelForCausalLM.from_pretrained(merged_dir, dtype=torch.float32).eval()
+    peft_model, _ = hf.load_model(str(tiny_model_dir()), adapter=str(out / "adapter"))
+    x = torch.tensor([[5, 17, 42, 99, 7]])
+    with torch.no_grad():
+        assert torch.allclose(merged(input_ids=x).logits, peft_model(input_ids=x).logits, atol=1e-4)
+
+
+def test_eval_reports_both_models(tiny_run):
+    from dagcraft.finetune.evaluate import evaluate, table
+
+    _, out = tiny_run
+    report = evaluate(adapter=out / "adapter", limit=3, out=out / "eval.json")
+    assert set(report["models"]) == {"base", "adapter"}
+    for res in report["models"].values():
+        assert res["n"] == 3 and 0.0 <= res["mean_token_accuracy"] <= 1.0
+        for mode in ("constrained", "greedy"):
+            assert res["exact_match"][mode]["all"]["n"] == 3
+        assert res["invalid_replies"]["constrained"] == 0  # constrained replies always parse
+    assert "exact match greedy: all (n=3)" in table(report)
+    assert json.loads((out / "eval.json").read_text())["n"] == 3
+
+
+def test_eval_loss_with_the_prefix_cache_equals_a_full_pass(tiny_run, spec):
+    """The scorer reuses the system prompt's KV cache; the loss must be the uncached one."""
+    from dagcraft.finetune.evaluate import _Scorer
+    from dagcraft.finetune.train import tiny_model_dir
+    from dagcraft.services.commander import hf
+
+    _, out = tiny_run
+    model, tok = hf.load_model(str(tiny_model_dir()), adapter=str(out / "adapter"))
+    rec = ds.read_jsonl(out / "data" / "val.jsonl")[0]
+    scorer = _Scorer(model, tok, spec)
+    ce, _, n = scorer.loss(rec["messages"])
+    prompt = tok.apply_chat_template(
+        rec["messages"][:-1], tokenize=True, add_generation_prompt=True
+    )
+    full = tok.apply_chat_template(rec["messages"], tokenize=True)
+    prompt, full = (p["input_ids"] if hasattr(p, "keys") else p for p in (prompt, full))
+    labels = torch.tensor([[-100] * len(prompt) + list(full[len(prompt) :])])
+    with torch.no_grad():
+        ref = model(input_ids=torch.tensor([full]), labels=labels).loss
+    assert n == len(full) - len(prompt)
+    assert ce / n == pytest.approx(float(ref), rel=1e-4)
+    assert scorer.greedy(rec["messages"]) == scorer.greedy(rec["messages"])  # cache not mutated
+
+
+def test_four_bit_unavailable_says_so_and_proceeds(tmp_path, monkeypatch, caplog):
+    from dagcraft.finetune import train as tr
+
+    monkeypatch.setattr(tr, "four_bit_support", lambda device: (False, "no NF4 kernels here"))
+    with caplog.at_level(logging.WARNING, logger="dagcraft.finetune"):
+        model, _, quantized = tr.load_base(_tiny_cfg(tmp_path, load_in_4bit=True), "cpu")
+    assert not quantized and next(model.parameters()).dtype == torch.float32
+    assert "cannot: no NF4 kernels here" in caplog.text and "WITHOUT quantization" in caplog.text
