@@ -140,7 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q = esub.add_parser("run", help="run one experiment, every seed recording an MCAP file")
     q.add_argument("name", help="experiment name (experiments/NAME.yaml) or a YAML path")
-    q.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1 (default: the file's)")
+    q.add_argument(
+        "--seeds", default=None, help="N: seeds 0..N-1; or a list, e.g. 1,2 (default: the file's)"
+    )
     q.add_argument("--out", type=Path, default=Path("runs/experiments"))
     q.add_argument("--budget", type=int, default=None, help="override the env-step budget")
     q.add_argument("--overwrite", action="store_true", help="replace existing seed folders")
@@ -182,6 +184,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sim-workers", type=int, default=1)
     p.add_argument("--run-dir", type=Path, default=None)
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p = bsub.add_parser(
+        "commander", help="LLM calls an HRL run needs (dedup + cache) and their latency"
+    )
+    p.add_argument("--config", type=Path, default=Path("configs/hrl_oracle.yaml"))
+    p.add_argument("--backend", default="hf", help="oracle, hf, ollama or openai")
+    p.add_argument("--model", default=None, help="the backend's model (default: its own)")
+    p.add_argument("--adapter", default=None, help="hf: a PEFT adapter directory")
+    p.add_argument("--reasoning-tokens", type=int, default=None)
+    p.add_argument("--recording", default=None, help="an MCAP file of an HRL run to replay")
+    p.add_argument("--requests", type=Path, default=Path("runs/bench_commander/requests.npz"),
+                   help="request stream file (made by an oracle HRL run when missing)")  # fmt: skip
+    p.add_argument("--max-steps", type=int, default=8_000_000)
+    p.add_argument("--max-seconds", type=float, default=None, help="stop the replay after this")
+    p.add_argument("--no-reflection", action="store_true")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    from dagcraft.finetune.cli import add_parser as add_finetune  # `dagcraft finetune ...`
+
+    add_finetune(sub)
     return parser
 
 
@@ -199,6 +219,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _dispatch(args: argparse.Namespace) -> int:
+    if args.command == "finetune":
+        return args.handler(args)
     from dagcraft.world import load_world
 
     if args.command in ("demo", "render"):
@@ -316,7 +338,10 @@ def _dispatch(args: argparse.Namespace) -> int:
                           f"budget={r['budget']} needs={','.join(r['needs']) or '-'}")  # fmt: skip
             return 0
         exp = experiments.find_experiment(args.name, args.dir)
-        seeds = list(range(args.seeds)) if args.seeds else None
+        seeds = None
+        if args.seeds:
+            parts = [int(x) for x in str(args.seeds).split(",")]
+            seeds = parts if "," in str(args.seeds) else list(range(parts[0]))
         results = experiments.run_experiment(exp, seeds=seeds, out=args.out, overwrite=args.overwrite,
                                              progress=not args.no_progress, budget=args.budget)  # fmt: skip
         for r in results:
@@ -370,6 +395,9 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(json.dumps(result) if args.json else json.dumps(result, indent=2))
         return 0
 
+    if args.command == "bench" and args.bench == "commander":
+        return _bench_commander(args)
+
     if args.command == "bench" and args.bench == "sim":
         from dagcraft.bench import bench_sim
 
@@ -389,6 +417,44 @@ def _dispatch(args: argparse.Namespace) -> int:
                 print(f"{key:28s} {value}")
         return 0
     raise AssertionError(f"unhandled command {args.command}")
+
+
+def _bench_commander(args: argparse.Namespace) -> int:
+    from dagcraft.bench import machine
+    from dagcraft.bench_commander import (
+        bench_commander,
+        load_requests,
+        record_requests,
+        requests_from_recording,
+    )
+    from dagcraft.services.learner.config import load_config
+    from dagcraft.world import load_world
+
+    cfg = load_config(args.config)
+    cfg.commander.backend = args.backend
+    for field in ("model", "adapter", "reasoning_tokens"):
+        if getattr(args, field) is not None:
+            setattr(cfg.commander, field, getattr(args, field))
+    if args.no_reflection:
+        cfg.hrl.reflection = False
+    cfg.validate()
+    source: dict = {}
+    if args.recording:
+        batches = requests_from_recording(args.recording, load_world(cfg.world))
+        source = {"recording": args.recording}
+    else:
+        if not args.requests.exists():
+            log.info("recording the request stream of an HRL + oracle run to 90%% Gold ...")
+            record_requests(str(args.config), max_steps=args.max_steps, out=args.requests)
+        batches, source = load_requests(args.requests)
+    result = {**bench_commander(cfg, batches, max_seconds=args.max_seconds), "stream": source,
+              "machine": machine()}  # fmt: skip
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for key, value in result.items():
+            print(f"{key:28s} {value}")
+    return 0
 
 
 def _overrides(cfg, args):
