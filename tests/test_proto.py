@@ -252,6 +252,10 @@ def sample_messages() -> dict[str, Message]:
             error="first reply was not JSON",
             attempt=2,
             n_envs_served=32,
+            fallback=True,
+            reasoning="pickaxe needs wood and stone",
+            repaired=True,
+            n_states=3,
         ),
         "dagcraft.v1.Control": pb.Control(
             header=header(),

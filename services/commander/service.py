@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from dagcraft import codec, topics
+from dagcraft.bus import warn_once
 from dagcraft.proto import pb
 from dagcraft.service import ServiceConfig, ServiceContext, run_service, service_entry
 from dagcraft.services.commander.core import Commander, make_backend, make_weights_asker
@@ -68,7 +69,8 @@ class CommanderService:
                     set_alias(target, display)
             except ValueError as exc:
                 self.ctx.count("rejected_aliases")
-                log.warning("alias %s -> %s refused: %s", target, display, exc)
+                warn_once(log, ("commander", "alias", target), "alias %s -> %s refused: %s",
+                          target, display, exc)  # fmt: skip
                 continue
             log.info("alias: %s is now shown as %r", target, display)
 
@@ -78,9 +80,8 @@ class CommanderService:
         completion = dict(zip(msg.subtasks, msg.completion_rates, strict=False))
         if set(completion) != {s.name for s in self.spec.subtasks}:
             self.ctx.count("rejected_stats")
-            log.warning(
-                "rejected training stats: subtasks %s are not the world's", sorted(completion)
-            )
+            warn_once(log, ("commander", key, "stats"),
+                      "rejected training stats: subtasks %s are not the world's", sorted(completion))  # fmt: skip
             return
         td_var = float(np.mean(msg.td_error_var)) if msg.td_error_var else 0.0
         out = self.board.on_update(update=int(msg.update), completion=completion,
@@ -115,7 +116,9 @@ class CommanderService:
             report = codec.report_from_msg(msg, self.spec)
         except ValueError as exc:
             self.ctx.count("rejected_reports")
-            log.warning("rejected inventory report on %s: %s", key, exc)
+            warn_once(
+                log, ("commander", key, "report"), "rejected inventory report on %s: %s", key, exc
+            )
             return
         if self.inline:
             with self._lock:
