@@ -39,6 +39,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--data", type=Path, default=None,
                    help="dataset folder with val.jsonl (default: the adapter's)")  # fmt: skip
     q.add_argument("--limit", type=int, default=None, help="first N validation examples")
+    q.add_argument("--per-phase", type=int, default=None,
+                   help="first K validation examples of each phase (a CPU-sized subset)")  # fmt: skip
+    q.add_argument("--base-report", type=Path, default=None,
+                   help="reuse the base model's scores from an earlier eval JSON (same examples)")  # fmt: skip
     q.add_argument("--modes", default="constrained,greedy",
                    help="comma list of decoding modes: constrained, greedy")  # fmt: skip
     q.add_argument("--no-base", action="store_true", help="skip the base model")
@@ -87,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
             adapter=args.adapter, base=args.base, data=args.data, limit=args.limit,
             modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
             include_base=not args.no_base, out=args.out, threads=args.threads,
+            per_phase=args.per_phase, base_report=args.base_report,
         )  # fmt: skip
         print_table(report)
         return 0

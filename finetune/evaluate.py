@@ -127,7 +127,7 @@ class _Scorer:
         correct = int((pred_logits.argmax(-1) == target).sum())
         return float(ce), correct, len(target)
 
-    def greedy(self, messages: list[dict], max_new_tokens: int = 128) -> str:
+    def greedy(self, messages: list[dict], max_new_tokens: int = 96) -> str:
         torch = self.torch
         ids = self._ids(self.tok.apply_chat_template(messages[:-1], tokenize=True,
                                                      add_generation_prompt=True))  # fmt: skip
@@ -210,11 +210,30 @@ def score_model(model, tok, spec: WorldSpec, records: Sequence[dict], train_bits
     }
 
 
+def select(records: list[dict], *, limit: int | None = None,
+           per_phase: int | None = None) -> list[dict]:  # fmt: skip
+    """The first ``per_phase`` examples of every phase (file order), then the first ``limit``:
+    a CPU-sized subset that still covers each phase."""
+    if per_phase:
+        seen: dict[int, int] = defaultdict(int)
+        kept = []
+        for r in records:
+            p = r["meta"]["phase"]
+            if seen[p] < per_phase:
+                seen[p] += 1
+                kept.append(r)
+        records = kept
+    return records[:limit] if limit else records
+
+
 def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
              data: str | Path | None = None, limit: int | None = None,
              modes: Sequence[str] = MODES, include_base: bool = True,
-             out: str | Path | None = None, threads: int | None = None) -> dict:  # fmt: skip
-    """Score the base model and/or the adapter on ``val.jsonl``; write and return the report."""
+             out: str | Path | None = None, threads: int | None = None,
+             per_phase: int | None = None,
+             base_report: str | Path | None = None) -> dict:  # fmt: skip
+    """Score the base model and/or the adapter on ``val.jsonl`` (or a per-phase subset); write
+    and return the report. ``base_report`` reuses the base model's scores from an earlier run."""
     import torch
 
     from dagcraft.services.commander.hf import load_model
@@ -231,9 +250,7 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
     if data_dir is None or not (data_dir / "val.jsonl").exists():
         raise FileNotFoundError(f"no val.jsonl under {data_dir}: pass --data")
     spec = load_world(cfg.get("world"))
-    records = (
-        read_jsonl(data_dir / "val.jsonl")[:limit] if limit else read_jsonl(data_dir / "val.jsonl")
-    )
+    records = select(read_jsonl(data_dir / "val.jsonl"), limit=limit, per_phase=per_phase)
     train_bits = {r["meta"]["bits"] for r in read_jsonl(data_dir / "train.jsonl")} if (
         data_dir / "train.jsonl").exists() else set()  # fmt: skip
     path = resolve_base(base)
@@ -242,6 +259,14 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
     runs = ([("base", None)] if include_base or adapter is None else []) + (
         [("adapter", adapter)] if adapter else []
     )
+    if base_report:  # the base model's scores from an earlier run on the same examples
+        prev = json.loads(Path(base_report).read_text(encoding="utf-8"))
+        if [r["bits"] for r in prev["models"]["base"]["examples"]] != [
+            r["meta"]["bits"] for r in records
+        ]:
+            raise ValueError(f"{base_report} was computed on other examples")
+        report["models"]["base"] = prev["models"]["base"]
+        runs = [r for r in runs if r[0] != "base"]
     for name, ad in runs:
         model, tok = load_model(path, adapter=str(ad) if ad else None)
         log.info("eval %s (%s%s) on %d examples", name, base, f" + {ad}" if ad else "",
