@@ -189,6 +189,10 @@ class ConstrainedDecoder:
         self.number_ok = [i for i, s in enumerate(texts) if s and i not in special and num.match(s) and s.strip()]  # fmt: skip
         self.texts = texts
         self._tries: dict[tuple[str, ...], TokenTrie] = {}
+        self._past = None  # the KV cache of the tokens in self._fed
+        self._fed: list[int] = []
+        self._pending: list[int] = []
+        self.prefix_reused = 0  # prompt tokens not re-read thanks to the kept cache
 
     def prompt_ids(self, messages: list[dict]) -> list[int]:
         out = self.tok.apply_chat_template(messages, add_generation_prompt=True, tokenize=True)
@@ -200,8 +204,23 @@ class ConstrainedDecoder:
 
     def render(self, messages: list[dict], segments: Sequence[Segment]) -> str:
         """The reply text. One KV cache runs through all segments: the prompt is read once,
-        literals are appended to the pending input, generated tokens are kept as generated."""
-        self._past, self._pending = None, self.prompt_ids(messages)
+        literals are appended to the pending input, generated tokens are kept as generated.
+        The cache is kept between calls and cropped to the prefix the next prompt shares with
+        the last one (the system turn, the start of the state), so that prefix is not re-read."""
+        ids = self.prompt_ids(messages)
+        keep = 0
+        if self._past is not None:
+            limit = min(len(ids) - 1, len(self._fed))  # feed at least one token
+            while keep < limit and self._fed[keep] == ids[keep]:
+                keep += 1
+        if keep > 0:
+            if len(self._fed) > keep:  # transformers 5: a negative count drops that many tokens
+                self._past.crop(keep - len(self._fed))
+            self._fed = self._fed[:keep]
+        else:
+            self._past, self._fed, keep = None, [], 0
+        self.prefix_reused += keep
+        self._pending = ids[keep:]
         text = ""
         for seg in segments:
             if seg.kind == "literal":
@@ -217,7 +236,6 @@ class ConstrainedDecoder:
             else:
                 piece = self._choose(seg.choices)
             text += piece
-        self._past = None
         return text
 
     @property
@@ -233,6 +251,7 @@ class ConstrainedDecoder:
         res = self.model(
             input_ids=self.torch.tensor([self._pending]), past_key_values=self._past, use_cache=True
         )
+        self._fed += self._pending
         self._past, self._pending = res.past_key_values, []
         return res.logits[0, -1]
 

@@ -437,7 +437,7 @@ class ClientSettings:
     adapter: str | None = None
     load_in_4bit: bool = False
     reasoning_tokens: int = 24
-    torch_threads: int = 1
+    torch_threads: int = 0
     json_mode: str = "schema"  # openai: "schema" | "object" | "none"
 
 
@@ -555,8 +555,6 @@ class HFClient:
 
                 from dagcraft.services.commander import hf
 
-                if self.s.torch_threads:
-                    torch.set_num_threads(self.s.torch_threads)
                 t0 = time.perf_counter()
                 net, tok = hf.load_model(self.s.model or hf.SMOLLM2, adapter=self.s.adapter,
                                          load_in_4bit=self.s.load_in_4bit)  # fmt: skip
@@ -579,7 +577,16 @@ class HFClient:
             else:
                 segs += [Segment("literal", f'{sep}"{key}": '), Segment("number", max_tokens=6)]
         segs.append(Segment("literal", "}"))
-        return self.decoder.render(messages, segs)
+        decoder = self.decoder
+        import torch
+
+        before = torch.get_num_threads()
+        if self.s.torch_threads:  # scoped: an in-process learner keeps its own thread count
+            torch.set_num_threads(self.s.torch_threads)
+        try:
+            return decoder.render(messages, segs)
+        finally:
+            torch.set_num_threads(before)
 
 
 class ScriptedClient:

@@ -120,8 +120,8 @@ class CommanderConfig:
     """ollama: how long the server keeps the model loaded after a query."""
     reasoning_tokens: int = 24
     """hf: most tokens of the free-text reasoning fields (0: empty reasoning, fastest)."""
-    torch_threads: int = 1
-    """hf: torch threads of the model (0: torch's default)."""
+    torch_threads: int = 0
+    """hf: torch threads while the model answers (0: the process's setting)."""
     timeout_s: float = 30.0
     """Per-query timeout; on expiry the fallback answers."""
     fallback: str = "previous"
