@@ -222,12 +222,24 @@ def test_identical_prompts_are_answered_from_the_cache(tmp_path):
     assert reloaded.decide([state()])[0].source == SOURCE_CACHE
 
 
-def test_invalid_replies_are_not_cached():
+def test_invalid_replies_are_cached_as_their_fallback_unless_disabled():
     client = ScriptedClient(["garbage"])
     backend = LLMBackend(SPEC, client, LLMSettings(repair=False))
+    first, again = backend.decide([state()])[0], backend.decide([state()])[0]
+    assert len(client.calls) == 1 and again.options == first.options
+    assert again.source == SOURCE_CACHE and backend.counters["fallbacks"] == 2
+    client = ScriptedClient(["garbage"])
+    backend = LLMBackend(SPEC, client, LLMSettings(repair=False, cache_invalid=False))
     backend.decide([state()])
     backend.decide([state()])
     assert len(client.calls) == 2
+
+
+def test_backend_errors_are_not_cached():
+    client = ScriptedClient([BackendError("timeout"), reply("CRAFT_PICKAXE", "CRAFT_PICKAXE")])
+    backend = LLMBackend(SPEC, client)
+    assert backend.decide([state()])[0].source == SOURCE_FALLBACK
+    assert backend.decide([state()])[0].source == SOURCE_LLM
 
 
 def test_lru_evicts_the_least_recently_used():

@@ -111,6 +111,7 @@ class LLMSettings:
     timeout_s: float = 30.0
     cache_size: int = 4096
     cache_path: str | None = None
+    cache_invalid: bool = True
     breaker_failures: int = 3
     breaker_cooldown_s: float = 5.0
     breaker_max_cooldown_s: float = 300.0
@@ -291,9 +292,11 @@ class LLMBackend:
                 opts = tuple(idx[n] for n in hit["options"])
                 if all(self.spec.option_feasible(o, st.bits) for o in opts):
                     self.counters["cache_hits"] += 1
+                    fell_back = bool(hit.get("fallback"))
+                    self.counters["fallbacks"] += fell_back
                     self._record(QueryRecord("assignment", self.name, self.client.model,
                                              msgs[-1]["content"], cache_hit=True,
-                                             reasoning=hit.get("reasoning", ""),
+                                             reasoning=hit.get("reasoning", ""), fallback=fell_back,
                                              parsed_json=json.dumps(hit["options"])))  # fmt: skip
                     return Decision(opts, SOURCE_CACHE, hit.get("reasoning", ""))
         if not self.breaker.allow():
@@ -304,7 +307,15 @@ class LLMBackend:
             self._record(r)
         if out.parsed is None:
             err = out.records[-1].error if out.records else "no reply"
-            return self._fallback(st, msgs, err, logged=True)
+            dec = self._fallback(st, msgs, err, logged=True)
+            if self.s.cache_invalid and err.startswith("invalid reply"):
+                # the model answered, wrongly: at temperature 0 it answers this prompt the same
+                # way next time, so its fallback is cached (a backend error is not: retried)
+                names = [self.spec.options[o].name for o in dec.options]
+                self.cache.put(
+                    key, {"options": names, "reasoning": dec.reasoning, "fallback": True}
+                )
+            return dec
         names = [self.spec.options[o].name for o in out.parsed.options]
         self.cache.put(key, {"options": names, "reasoning": out.parsed.reasoning})
         return Decision(out.parsed.options, SOURCE_LLM, out.parsed.reasoning)
@@ -551,8 +562,6 @@ class HFClient:
     def decoder(self):
         with self._init_lock:
             if self._decoder is None:
-                import torch
-
                 from dagcraft.services.commander import hf
 
                 t0 = time.perf_counter()
@@ -664,6 +673,6 @@ def settings_from_config(cfg) -> LLMSettings:
     return LLMSettings(
         reflection=cfg.hrl.reflection, stale_steps=cfg.hrl.stale_steps, fallback=c.fallback,
         repair=c.repair, constrain=c.constrain, timeout_s=c.timeout_s, cache_size=c.cache_size,
-        cache_path=c.cache_path, breaker_failures=c.breaker_failures,
+        cache_path=c.cache_path, cache_invalid=c.cache_invalid, breaker_failures=c.breaker_failures,
         breaker_cooldown_s=c.breaker_cooldown_s, breaker_max_cooldown_s=c.breaker_max_cooldown_s,
     )  # fmt: skip

@@ -136,6 +136,10 @@ class CommanderConfig:
     """LRU cache entries (canonical prompt -> validated reply); 0 disables the cache."""
     cache_path: str | None = None
     """Persist the cache to this JSON file (loaded at start, saved at the end)."""
+    cache_invalid: bool = True
+    """Cache a reply still invalid after its repair as its fallback decision: at temperature 0
+    the model answers the same prompt the same way, so asking again only costs time. false:
+    ask again next time (useful with temperature > 0). Backend errors are never cached."""
     breaker_failures: int = 3
     """Consecutive backend failures that open the circuit breaker (queries then fall back)."""
     breaker_cooldown_s: float = 5.0
