@@ -96,9 +96,20 @@ def smollm2_dir() -> Path:
     return out
 
 
+SMOLLM2_ALIASES = {"", SMOLLM2, "smollm2-135m-instruct", "huggingfacetb/smollm2-135m-instruct"}
+
+
 def resolve_model(model: str) -> str:
-    """``smollm2`` (the default) -> the converted copy; anything else is a local path or id."""
-    return str(smollm2_dir()) if model in ("", SMOLLM2) else model
+    """``smollm2`` (the default; also its hub names) -> the converted copy of the packaged GGUF;
+    anything else is a local model directory (nothing is downloaded at run time)."""
+    if model.lower() in SMOLLM2_ALIASES:
+        return str(smollm2_dir())
+    if not Path(model).exists():
+        raise FileNotFoundError(
+            f"model {model!r} is not a local directory (models are not downloaded here; "
+            "use 'smollm2' or a path)"
+        )
+    return model
 
 
 def load_model(model: str = SMOLLM2, *, adapter: str | None = None, load_in_4bit: bool = False,
