@@ -25,8 +25,7 @@ Tables (rows and columns as in the thesis, one column per configuration, seeds a
   TD error (all updates) -- TD error = the learner's per-update mean TD error, averaged over
   agents;
 * Table 10, steps to 90%: the env step of the first TrainingStats with completion >= 0.9 once at
-  least ``min_episodes`` episodes have finished (earlier, the window holds a handful of episodes
-  and one lucky one reads as 100%).
+  least ``min_episodes`` (100) episodes have finished (with fewer, one lucky episode reads as 100%).
 
 Figures (PNG, matplotlib Agg): completion curves, reward curves, weight evolution, max-KL per
 update with the 0.015 line, TD-error variance; mean over seeds with a min-max band.
@@ -50,8 +49,12 @@ KL_THRESHOLD = 0.015
 """The target-KL line drawn on the KL figure (thesis Table 7, delta = 0.015)."""
 FINAL_UPDATES = 100
 """Table 9's "final TD error" averages the last this many updates (as the thesis)."""
-MIN_EPISODES = 1000
-"""Table 10 counts a 90% crossing only once this many episodes have finished (the window)."""
+MIN_EPISODES = 100
+"""Table 10 counts a 90% crossing only once this many episodes have finished. Before the
+learner's window (1,000) is full its rate covers every episode so far, which is no easier to
+push over 90% than the last 1,000; only a handful of episodes would be noise. Waiting for a
+full window instead would put every early crossing at ~0.8M steps (1,000 episodes of 800 steps
+over 128 envs), whatever the run does."""
 
 _SEED_DIR = re.compile(r"^seed-?(\d+)$")
 _TOPICS = [
