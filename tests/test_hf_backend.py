@@ -112,3 +112,14 @@ def test_real_smollm2_answers_a_real_state_with_a_valid_assignment():
     assert all(SPEC.option_feasible(o, st.bits) for o in dec.options)
     assert rec.model == "smollm2" and rec.latency_s > 0
     assert (hf.cache_dir() / "smollm2-135m-instruct" / "config.json").exists()
+
+
+def test_the_model_loads_in_4bit_nf4_and_still_answers(tiny):
+    """bitsandbytes' NF4 (double quant, bf16 compute) runs on CPU too (bitsandbytes 0.50)."""
+    net, _ = hf.load_model(tiny, load_in_4bit=True)
+    assert any("4bit" in type(m).__name__ for m in net.modules())
+    client = HFClient(ClientSettings(model=tiny, load_in_4bit=True, reasoning_tokens=2))
+    backend = LLMBackend(SPEC, client, LLMSettings(constrain="feasible"))
+    (dec,) = backend.decide(STATES[1:2])
+    (rec,) = backend.drain_records()
+    assert parse_assignment(rec.raw_reply, SPEC, STATES[1].bits).options == dec.options
