@@ -133,6 +133,9 @@ def bench_train(
     }
     if trainer.commander is not None:
         out["commander_states_asked"] = trainer.commander.counters["states"]
+        llm = getattr(trainer.commander.backend, "counters", None)
+        if llm is not None:  # an LLM: backend calls, cache hits, fallbacks (training only)
+            out["llm"] = dict(llm)
     if eval_episodes:
         t0 = time.perf_counter()
         ev = evaluate(trainer, episodes=eval_episodes)
