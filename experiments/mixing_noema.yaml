@@ -4,7 +4,10 @@ name: mixing_noema
 description: Mixing Board, scripted weights commander, EMA off (ablation)
 thesis: Table 10 (No-EMA); Figures 27-29
 base: configs/mixing_noema.yaml
+overrides:
+  ppo:
+    torch_threads: 1  # a shared 2-core machine: one thread stalls less when others hold the cores
 seeds: [0]
 run: in-process
-budget: 3500000
+budget: 2500000
 needs: []

@@ -4,7 +4,10 @@ name: mixing_scripted
 description: Mixing Board, scripted weights commander, EMA on (alpha 0.2), static enemy
 thesis: Table 10 (With-EMA); Figures 19-21 (the LLM Mixing Boards), 27-29
 base: configs/mixing_scripted.yaml
+overrides:
+  ppo:
+    torch_threads: 1  # a shared 2-core machine: one thread stalls less when others hold the cores
 seeds: [0]
 run: in-process
-budget: 3500000
+budget: 2500000
 needs: []
