@@ -8,6 +8,8 @@ base: configs/mixing_shift_zylorg.yaml
 overrides:
   commander:
     backend: scripted
+  ppo:
+    torch_threads: 1  # a shared 2-core machine: one thread stalls less when others hold the cores
 seeds: [0]
 run: in-process
 budget: 9000000
