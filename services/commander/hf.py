@@ -260,11 +260,11 @@ class ConstrainedDecoder:
     def _step(self):
         """Feed the pending tokens; the logits of the next token."""
         res = self.model(  # logits of the last position only: a prompt's are 600 x 49k floats
-            input_ids=self.torch.tensor([self._pending]), past_key_values=self._past,
+            input_ids=self.torch.tensor([self._pending]), cache=self._past,
             use_cache=True, logits_to_keep=1,
         )  # fmt: skip
         self._fed += self._pending
-        self._past, self._pending = res.past_key_values, []
+        self._past, self._pending = res.cache, []
         return res.logits[0, -1]
 
     def _free(self, allowed: list[int], end: list[int], max_tokens: int) -> str:
