@@ -59,7 +59,7 @@ def default_data_dir(meta: dict) -> Path | None:
     return None
 
 
-def reply_segments(spec: WorldSpec, *, reflection: bool, text_tokens: int = 32):
+def reply_segments(spec: WorldSpec, *, reflection: bool, text_tokens: int = 24):
     """The constrained template of a reply: the same keys, in the same order, as the dataset's
     replies (``prompts.reply_keys``); free text for reasoning keys, a choice of option names."""
     from dagcraft.services.commander.hf import Segment
@@ -127,7 +127,7 @@ class _Scorer:
         correct = int((pred_logits.argmax(-1) == target).sum())
         return float(ce), correct, len(target)
 
-    def greedy(self, messages: list[dict], max_new_tokens: int = 96) -> str:
+    def greedy(self, messages: list[dict], max_new_tokens: int = 80) -> str:
         torch = self.torch
         ids = self._ids(self.tok.apply_chat_template(messages[:-1], tokenize=True,
                                                      add_generation_prompt=True))  # fmt: skip
@@ -148,15 +148,56 @@ class _Scorer:
         return self._decoder.render(messages[:-1], reply_segments(self.spec, reflection=reflection))
 
 
-def _match(spec: WorldSpec, text: str, meta: dict) -> tuple[bool, str]:
-    """(exact match, outcome): outcome is 'ok', 'wrong' or the parser's complaint."""
+OUTCOMES = ("match", "wrong", "infeasible", "unparseable")
+
+
+def outcome(spec: WorldSpec, text: str, meta: dict) -> str:
+    """'match' (the oracle's options), 'wrong' (valid and feasible, not the oracle's),
+    'infeasible' (valid option names the DAG rejects for this inventory) or 'unparseable'."""
     try:
         parsed = parse_assignment(text, spec, int(meta["bits"]))
-    except ReplyError as exc:
-        return False, f"invalid: {exc}"
-    return list(parsed.options) == list(meta["label"]), "ok" if list(parsed.options) == list(
-        meta["label"]
-    ) else "wrong"
+    except ReplyError:
+        return "infeasible" if _names_ok(spec, text) else "unparseable"
+    return "match" if list(parsed.options) == list(meta["label"]) else "wrong"
+
+
+def _names_ok(spec: WorldSpec, text: str) -> bool:
+    """Whether ``text`` is JSON naming a real option for every agent (feasible or not)."""
+    from dagcraft.services.commander.replies import extract_json
+
+    try:
+        obj = extract_json(text)
+    except ReplyError:
+        return False
+    names = {o.name.upper() for o in spec.options}
+    for a in range(spec.n_agents):
+        v = obj.get(prompts.option_key(a))
+        if not isinstance(v, str) or v.strip().strip("\"'").upper().replace(" ", "_") not in names:
+            return False
+    return True
+
+
+def summarize(rows: Sequence[dict], modes: Sequence[str], train_bits: set[int]) -> dict:
+    """Exact-match rates per split and outcome counts per mode, from scored rows."""
+    exact: dict[str, dict] = {}
+    outcomes: dict[str, dict] = {}
+    for mode in modes:
+        groups: dict[str, list[bool]] = defaultdict(list)
+        for r in rows:
+            hit = r[mode]["outcome"] == "match"
+            for k in (
+                "all", f"phase {r['phase']}",
+                "with reflection prefix" if r["prior"] else "without reflection prefix",
+                "soa" if r["soa"] else "no soa",
+                "inventory seen in train" if r["bits"] in train_bits else "inventory unseen in train",
+            ):  # fmt: skip
+                groups[k].append(hit)
+        exact[mode] = {
+            k: {"n": len(v), "exact_match": round(sum(v) / len(v), 4)}
+            for k, v in sorted(groups.items(), key=lambda kv: (kv[0] != "all", kv[0]))
+        }
+        outcomes[mode] = {o: sum(r[mode]["outcome"] == o for r in rows) for o in OUTCOMES}
+    return {"exact_match": exact, "outcomes": outcomes}
 
 
 def score_model(model, tok, spec: WorldSpec, records: Sequence[dict], train_bits: set[int],
@@ -167,7 +208,6 @@ def score_model(model, tok, spec: WorldSpec, records: Sequence[dict], train_bits
     scorer = _Scorer(model, tok, spec)
     ce_sum = correct = tokens = 0.0
     rows = []
-    groups: dict[str, dict[str, list[bool]]] = {m: defaultdict(list) for m in modes}
     t0 = time.perf_counter()
     for rec in tqdm(records, desc=f"eval {label}".strip(), leave=False):
         meta, msgs = rec["meta"], rec["messages"]
@@ -175,36 +215,18 @@ def score_model(model, tok, spec: WorldSpec, records: Sequence[dict], train_bits
         ce_sum, correct, tokens = ce_sum + ce, correct + ok_tok, tokens + n_tok
         row = {"bits": meta["bits"], "phase": meta["phase"], "label": meta["label"],
                "prior": meta["prior"], "soa": meta["soa"], "loss": ce / max(n_tok, 1)}  # fmt: skip
-        keys = [
-            "all", f"phase {meta['phase']}",
-            "with reflection prefix" if meta["prior"] else "without reflection prefix",
-            "soa" if meta["soa"] else "no soa",
-            "inventory seen in train" if meta["bits"] in train_bits else "inventory unseen in train",
-        ]  # fmt: skip
         for mode in modes:
             if mode == "greedy":
                 text = scorer.greedy(msgs)
             else:
                 text = scorer.constrained(msgs, bool(meta["reflection_prompt"]))
-            hit, outcome = _match(spec, text, meta)
-            row[mode] = {"reply": text, "match": hit, "outcome": outcome}
-            for k in keys:
-                groups[mode][k].append(hit)
+            row[mode] = {"reply": text, "outcome": outcome(spec, text, meta)}
         rows.append(row)
-    exact = {
-        mode: {k: {"n": len(v), "exact_match": round(sum(v) / len(v), 4)} for k, v in sorted(
-            g.items(), key=lambda kv: (kv[0] != "all", kv[0]))}
-        for mode, g in groups.items()
-    }  # fmt: skip
-    invalid = {
-        mode: sum(1 for r in rows if r[mode]["outcome"].startswith("invalid")) for mode in modes
-    }
     return {
         "n": len(records),
         "eval_loss": round(ce_sum / max(tokens, 1), 5),
         "mean_token_accuracy": round(correct / max(tokens, 1), 5),
-        "exact_match": exact,
-        "invalid_replies": invalid,
+        **summarize(rows, modes, train_bits),
         "wall_s": round(time.perf_counter() - t0, 1),
         "examples": rows,
     }
@@ -265,7 +287,13 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
             r["meta"]["bits"] for r in records
         ]:
             raise ValueError(f"{base_report} was computed on other examples")
-        report["models"]["base"] = prev["models"]["base"]
+        base_res = prev["models"]["base"]
+        for r, rec in zip(base_res["examples"], records, strict=True):
+            for mode in modes:
+                r[mode]["outcome"] = outcome(spec, r[mode]["reply"], rec["meta"])
+        base_res.update(summarize(base_res["examples"], modes, train_bits))
+        base_res.pop("invalid_replies", None)
+        report["models"]["base"] = base_res
         runs = [r for r in runs if r[0] != "base"]
     for name, ad in runs:
         model, tok = load_model(path, adapter=str(ad) if ad else None)
@@ -291,7 +319,8 @@ def table(report: dict) -> str:
     row("eval loss (reply tokens)", [f"{res[n]['eval_loss']:.4f}" for n in names])
     row("mean token accuracy", [f"{res[n]['mean_token_accuracy']:.2%}" for n in names])
     for mode in report["modes"]:
-        row(f"invalid replies ({mode})", [res[n]["invalid_replies"][mode] for n in names])
+        for o in OUTCOMES[1:]:
+            row(f"{o} replies ({mode})", [res[n]["outcomes"][mode][o] for n in names])
         keys = list(res[names[0]]["exact_match"][mode])
         for k in keys:
             cells = []

@@ -242,8 +242,8 @@ def test_export_merges_into_a_loadable_model(tiny_run, tmp_path):
         assert torch.allclose(merged(input_ids=x).logits, peft_model(input_ids=x).logits, atol=1e-4)
 
 
-def test_eval_reports_both_models(tiny_run):
-    from dagcraft.finetune.evaluate import evaluate, table
+def test_eval_reports_both_models(tiny_run, spec):
+    from dagcraft.finetune.evaluate import evaluate, outcome, table
 
     _, out = tiny_run
     report = evaluate(adapter=out / "adapter", limit=3, out=out / "eval.json")
@@ -252,8 +252,27 @@ def test_eval_reports_both_models(tiny_run):
         assert res["n"] == 3 and 0.0 <= res["mean_token_accuracy"] <= 1.0
         for mode in ("constrained", "greedy"):
             assert res["exact_match"][mode]["all"]["n"] == 3
-        assert res["invalid_replies"]["constrained"] == 0  # constrained replies always parse
+        assert res["outcomes"]["constrained"]["unparseable"] == 0  # constrained JSON always parses
+        assert sum(res["outcomes"]["greedy"].values()) == 3
     assert "exact match greedy: all (n=3)" in table(report)
+    # outcomes: the parser's verdict, with the DAG check told apart from bad JSON
+    meta = {"bits": 0, "label": [0, 1]}
+    assert (
+        outcome(spec, '{"agent_0_option": "COLLECT_WOOD", "agent_1_option": "COLLECT_STONE"}', meta)
+        == "match"
+    )
+    assert (
+        outcome(spec, '{"agent_0_option": "IDLE", "agent_1_option": "COLLECT_STONE"}', meta)
+        == "wrong"
+    )
+    assert (
+        outcome(spec, '{"agent_0_option": "MINE_IRON", "agent_1_option": "IDLE"}', meta)
+        == "infeasible"
+    )
+    assert (
+        outcome(spec, '{"agent_0_option": "DANCE", "agent_1_option": "IDLE"}', meta)
+        == "unparseable"
+    )
     assert json.loads((out / "eval.json").read_text())["n"] == 3
 
 
