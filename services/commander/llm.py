@@ -448,7 +448,7 @@ class ClientSettings:
     adapter: str | None = None
     load_in_4bit: bool = False
     reasoning_tokens: int = 24
-    torch_threads: int = 0
+    torch_threads: int = 1
     json_mode: str = "schema"  # openai: "schema" | "object" | "none"
 
 

@@ -120,8 +120,10 @@ class CommanderConfig:
     """ollama: how long the server keeps the model loaded after a query."""
     reasoning_tokens: int = 24
     """hf: most tokens of the free-text reasoning fields (0: empty reasoning, fastest)."""
-    torch_threads: int = 0
-    """hf: torch threads while the model answers (0: the process's setting)."""
+    torch_threads: int = 1
+    """hf: torch threads while the model answers (0: the process's setting). One by default: the
+    commander shares the CPU with the sims and the learner, and an oversubscribed 2-thread
+    query was measured 7x slower (52 s vs 7 s) than a 1-thread one on a busy 2-core machine."""
     timeout_s: float = 30.0
     """Per-query timeout; on expiry the fallback answers."""
     fallback: str = "previous"
