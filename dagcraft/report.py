@@ -274,7 +274,7 @@ def step_cell(values: list[int | None]) -> str:
     if not got:
         return "—"
     cell = fmt_steps(float(np.mean(got)))
-    if len(got) > 1:
+    if len(got) > 1 and min(got) != max(got):
         cell += f" ({fmt_steps(min(got))}–{fmt_steps(max(got))})"
     if len(got) < len(values):
         cell += f" [{len(got)}/{len(values)} seeds]"
@@ -286,7 +286,7 @@ def num_cell(values: list[float], fmt: str) -> str:
     if not vals:
         return "—"
     cell = format(float(np.mean(vals)), fmt)
-    if len(vals) > 1:
+    if len(vals) > 1 and format(min(vals), fmt) != format(max(vals), fmt):
         cell += f" ({format(min(vals), fmt)}–{format(max(vals), fmt)})"
     return cell
 
@@ -528,7 +528,7 @@ def build_report(paths: list[Path], out: Path, *, title: str = "dagcraft experim
         f"# {title}",
         "",
         "Computed by `dagcraft report` from the MCAP recordings alone; one column per "
-        "configuration, mean over seeds with the (min–max) range when several seeds ran; "
+        "configuration, mean over seeds with the (min–max) range when several seeds ran and differ; "
         "`[k/n seeds]` when only k of n seeds got there, `—` when none did within the budget.",
         "",
         "## Runs",
