@@ -343,7 +343,9 @@ def _dispatch(args: argparse.Namespace) -> int:
             parts = [int(x) for x in str(args.seeds).split(",")]
             seeds = parts if "," in str(args.seeds) else list(range(parts[0]))
             if not seeds:
-                log.error("--seeds %s runs no seed (N counts seeds 0..N-1; a list: 0,2)", args.seeds)
+                log.error(
+                    "--seeds %s runs no seed (N counts seeds 0..N-1; a list: 0,2)", args.seeds
+                )
                 return 2
         results = experiments.run_experiment(exp, seeds=seeds, out=args.out, overwrite=args.overwrite,
                                              progress=not args.no_progress, budget=args.budget)  # fmt: skip
