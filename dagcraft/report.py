@@ -62,6 +62,7 @@ _TOPICS = [
     "dagcraft/*/commander/weights",
     "dagcraft/*/commander/query_log",
     "dagcraft/*/sim/*/inventory",
+    "dagcraft/*/commander/assignment/*",
     "dagcraft/*/sim/*/episode",
 ]
 
@@ -96,6 +97,7 @@ class RunData:
     env_requests: int = 0
     backend_calls: int = 0
     states_asked: int = 0
+    fallbacks: int = 0
     weight_queries: int = 0
     episodes_recorded: int = 0
     recording_s: float = 0.0
@@ -162,6 +164,8 @@ def load_run(run_dir: Path) -> RunData:
             elif isinstance(msg, pb.InventoryReport):
                 run.env_requests += len(msg.env_ids)
                 run.staleness_resets += sum(t == pb.TRIGGER_STALE for t in msg.triggers)
+            elif isinstance(msg, pb.OptionAssignment):  # env answers the fallback gave
+                run.fallbacks += sum(s == pb.SOURCE_FALLBACK for s in msg.sources)
             elif isinstance(msg, pb.CommanderQueryLog):
                 if msg.kind == pb.CommanderQueryLog.KIND_WEIGHTS:
                     run.weight_queries += 1
@@ -237,6 +241,7 @@ def stability(run: RunData, final_updates: int = FINAL_UPDATES) -> dict[str, flo
         "env_requests": run.env_requests,
         "backend_calls": run.backend_calls + run.weight_queries,
         "states_asked": run.states_asked,
+        "fallbacks": run.fallbacks,
         "td_final": float(np.nanmean(run.td_mean[-final_updates:])),
         "td_mean": float(np.nanmean(run.td_mean)),
         "td_var_mean": float(np.nanmean(run.td_var)),
@@ -323,6 +328,7 @@ _T9_ROWS = [
     ("Commander requests (env-level)", "env_requests", ".0f"),
     ("Commander backend calls", "backend_calls", ".0f"),
     ("Distinct states asked", "states_asked", ".0f"),
+    ("Commander fallbacks (env answers)", "fallbacks", ".0f"),
     ("Mixing Board interventions", "interventions", ".0f"),
     (f"Final TD error (last {FINAL_UPDATES} updates)", "td_final", ".4f"),
     ("Mean TD error (all updates)", "td_mean", ".4f"),
