@@ -63,3 +63,27 @@ def test_every_llm_query_is_in_the_recording(llm_run):
         m.kind in (pb.CommanderQueryLog.KIND_ASSIGNMENT, pb.CommanderQueryLog.KIND_REPAIR)
         for m in logs
     )
+
+
+def _service(tmp_path, text: str):
+    """A CommanderService on a stub context (no bus): enough to check its construction."""
+    from types import SimpleNamespace
+
+    from dagcraft.services.commander.service import CommanderService
+
+    path = tmp_path / "c.yaml"
+    path.write_text(text)
+    bus = SimpleNamespace(subscribe=lambda *a, **k: None)
+    ctx = SimpleNamespace(bus=bus, key=lambda topic, **p: topic.name, control_handlers=[])
+    return CommanderService(ServiceConfig(config=str(path)), ctx)
+
+
+def test_the_commander_service_schedules_the_configs_semantic_shift(tmp_path):
+    from dagcraft.yamlpos import ConfigError
+
+    svc = _service(tmp_path, "mode: mixing\ncommander: {backend: scripted}\n"
+                   "shift: {at_update: 500, aliases: {workbench: Furnace}}\n")  # fmt: skip
+    assert svc.board._shift == (500, {"workbench": "Furnace"})
+    with pytest.raises(ConfigError, match="unknown target 'workbenh'"):
+        _service(tmp_path, "mode: mixing\ncommander: {backend: scripted}\n"
+                 "shift: {at_update: 5, aliases: {workbenh: Furnace}}\n")  # fmt: skip

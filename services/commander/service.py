@@ -21,6 +21,7 @@ from dagcraft.proto import pb
 from dagcraft.service import ServiceConfig, ServiceContext, run_service, service_entry
 from dagcraft.services.commander.core import Commander, make_backend, make_weights_asker
 from dagcraft.world import load_world
+from dagcraft.yamlpos import ConfigError
 
 log = logging.getLogger("dagcraft.commander")
 
@@ -49,6 +50,10 @@ class CommanderService:
                 self.spec, tc.mixing, ask=make_weights_asker(tc),
                 scripted=tc.commander.backend == "scripted",
             )  # fmt: skip
+            try:  # the config's semantic shift (7.4.3), validated now rather than at the update
+                self.board.schedule_shift(tc.shift.at_update, tc.shift.aliases)
+            except ValueError as exc:
+                raise ConfigError(f"config: shift: {exc}") from None
             ctx.bus.subscribe(ctx.key(topics.STATS), self._on_stats)
         ctx.control_handlers.append(self._on_control)
         ctx.bus.subscribe(topics.INVENTORY.subscription(cfg.run_id), self._on_report)
