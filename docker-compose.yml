@@ -12,6 +12,15 @@
 # must be writable by the image's uid (build with --build-arg DAGCRAFT_UID=$(id -u)).
 #
 # The router config is generated: python scripts/gen_zenoh_configs.py (--check in the tests).
+#
+# DAGCRAFT_TOKEN is required (no default: a default would be a secret everyone knows): every
+# dagcraft service gets it from your environment, and only a Control carrying it is obeyed.
+#   export DAGCRAFT_TOKEN=$(openssl rand -base64 24)   # or DAGCRAFT_TOKEN=... in ./.env
+# (compose reads ./.env; keep that file out of git). Without it `docker compose` refuses to
+# start and says "set DAGCRAFT_TOKEN".
+
+x-dagcraft-env: &dagcraft-env
+  DAGCRAFT_TOKEN: ${DAGCRAFT_TOKEN:?set DAGCRAFT_TOKEN (see the top of docker-compose.yml)}
 
 networks:
   dagcraft:
@@ -38,6 +47,7 @@ services:
   monitor:
     build: .
     image: dagcraft:latest
+    environment: *dagcraft-env
     command: ["python", "-m", "dagcraft.services.monitor.service",
               "--connect", "tcp/zenohd:7447", "--run-id", "compose",
               "--config", "configs/hrl_oracle.yaml", "--run-dir", "/app/runs/compose",
@@ -54,6 +64,7 @@ services:
   commander:
     build: .
     image: dagcraft:latest
+    environment: *dagcraft-env
     command: ["python", "-m", "dagcraft.services.commander.service",
               "--connect", "tcp/zenohd:7447", "--run-id", "compose",
               "--config", "configs/hrl_oracle.yaml", "--run-dir", "/app/runs/compose",
@@ -68,6 +79,7 @@ services:
   learner:
     build: .
     image: dagcraft:latest
+    environment: *dagcraft-env
     command: ["python", "-m", "dagcraft.services.learner.service",
               "--connect", "tcp/zenohd:7447", "--run-id", "compose",
               "--config", "configs/hrl_oracle.yaml", "--run-dir", "/app/runs/compose",
@@ -97,6 +109,7 @@ services:
   sim:
     build: .
     image: dagcraft:latest
+    environment: *dagcraft-env
     command: ["python", "-m", "dagcraft.services.sim.service",
               "--connect", "tcp/zenohd:7447", "--run-id", "compose",
               "--config", "configs/hrl_oracle.yaml", "--run-dir", "/app/runs/compose",

@@ -11,6 +11,7 @@ the network rule and are what ``scripts/gen_zenoh_configs.py`` generates.
 from __future__ import annotations
 
 import json
+import os
 import re
 import shlex
 import shutil
@@ -83,10 +84,28 @@ def test_compose_config_is_valid(profile: str | None) -> None:
     args = [*cli, "-f", str(COMPOSE)]
     if profile:
         args += ["--profile", profile]
-    proc = subprocess.run(
-        [*args, "config", "-q"], cwd=ROOT, capture_output=True, text=True, timeout=60, check=False
-    )
+    env = {**os.environ, "DAGCRAFT_TOKEN": "test-token"}  # required by the compose file
+    proc = subprocess.run([*args, "config", "-q"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=60, check=False, env=env)  # fmt: skip
     assert proc.returncode == 0, proc.stderr or proc.stdout
+
+
+def test_compose_requires_the_token() -> None:
+    """No default token: without DAGCRAFT_TOKEN compose refuses, naming the variable."""
+    cli = _compose_cli()
+    if cli is None:
+        pytest.skip("docker-compose is not installed (apt-get install docker-compose; CI has it)")
+    env = {k: v for k, v in os.environ.items() if k != "DAGCRAFT_TOKEN"}
+    proc = subprocess.run([*cli, "-f", str(COMPOSE), "config", "-q"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60, check=False, env=env)  # fmt: skip
+    assert proc.returncode != 0
+    assert "set DAGCRAFT_TOKEN" in proc.stderr + proc.stdout
+
+
+def test_every_dagcraft_service_gets_the_token_from_the_environment() -> None:
+    for name in DAGCRAFT_SERVICES:
+        env = services()[name].get("environment", {})
+        assert env.get("DAGCRAFT_TOKEN", "").startswith("${DAGCRAFT_TOKEN:?"), name
 
 
 def test_expected_services() -> None:
