@@ -167,6 +167,9 @@ class McapRecorder:
         self._pending_since = 0.0  # time.monotonic() of the oldest of them
         self._closed = False
         self._final_size = 0
+        #: The first OSError writing or flushing this file (disk full, read-only, I/O error);
+        #: once set, the file is given up (:meth:`abandon`) and :meth:`write` raises it again.
+        self.error: OSError | None = None
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file: BinaryIO = open(self.path, "wb" if overwrite else "xb")  # noqa: SIM115
@@ -223,41 +226,52 @@ class McapRecorder:
         if self._redact and message_type == CONTROL_TYPE:
             data = _blank_control_token(cls, data, key)
         with self._lock:
+            if self.error is not None:
+                raise self.error
             if self._closed:
                 raise RuntimeError(f"recorder {self.path} is closed")
-            channel_id = self._channel_ids.get(key)
-            if channel_id is None:
-                schema_id = self._schema_ids.get(message_type)
-                if schema_id is None:
-                    schema_id = self._writer.register_schema(
-                        name=message_type, encoding=SchemaEncoding.Protobuf, data=self._schema_data
-                    )
-                    self._schema_ids[message_type] = schema_id
-                channel_id = self._writer.register_channel(
-                    topic=key, message_encoding=MessageEncoding.Protobuf, schema_id=schema_id
+            try:
+                self._write_locked(key, message_type, data, log_time_ns, publish_time_ns)
+            except OSError as exc:
+                self.error = exc
+                raise
+
+    def _write_locked(self, key: str, message_type: str, data: bytes, log_time_ns: int | None,
+                      publish_time_ns: int | None) -> None:  # fmt: skip
+        """The body of :meth:`write` (the caller holds the lock)."""
+        channel_id = self._channel_ids.get(key)
+        if channel_id is None:
+            schema_id = self._schema_ids.get(message_type)
+            if schema_id is None:
+                schema_id = self._writer.register_schema(
+                    name=message_type, encoding=SchemaEncoding.Protobuf, data=self._schema_data
                 )
-                self._channel_ids[key] = channel_id
-                self._channel_types[key] = message_type
-            elif self._channel_types[key] != message_type:
-                raise ValueError(
-                    f"key {key!r} is recorded as {self._channel_types[key]}, got {message_type}"
-                )
-            log_time = self._clock() if log_time_ns is None else int(log_time_ns)
-            publish_time = log_time if publish_time_ns is None else int(publish_time_ns)
-            sequence = self.counts.get(key, 0)
-            self._writer.add_message(
-                channel_id=channel_id,
-                log_time=log_time,
-                data=data,
-                publish_time=publish_time,
-                sequence=sequence & 0xFFFFFFFF,
+                self._schema_ids[message_type] = schema_id
+            channel_id = self._writer.register_channel(
+                topic=key, message_encoding=MessageEncoding.Protobuf, schema_id=schema_id
             )
-            self.counts[key] = sequence + 1
-            self.messages += 1
-            if self._pending == 0:
-                self._pending_since = time.monotonic()
-            self._pending += 1
-            self._maybe_flush_locked()
+            self._channel_ids[key] = channel_id
+            self._channel_types[key] = message_type
+        elif self._channel_types[key] != message_type:
+            raise ValueError(
+                f"key {key!r} is recorded as {self._channel_types[key]}, got {message_type}"
+            )
+        log_time = self._clock() if log_time_ns is None else int(log_time_ns)
+        publish_time = log_time if publish_time_ns is None else int(publish_time_ns)
+        sequence = self.counts.get(key, 0)
+        self._writer.add_message(
+            channel_id=channel_id,
+            log_time=log_time,
+            data=data,
+            publish_time=publish_time,
+            sequence=sequence & 0xFFFFFFFF,
+        )
+        self.counts[key] = sequence + 1
+        self.messages += 1
+        if self._pending == 0:
+            self._pending_since = time.monotonic()
+        self._pending += 1
+        self._maybe_flush_locked()
 
     def maybe_flush(self) -> bool:
         """Flush (see :meth:`flush`) if a message has waited ``flush_interval_s`` or longer.
@@ -335,11 +349,33 @@ class McapRecorder:
     def _flush_locked(self) -> None:
         # Writer.flush(): finalize the chunk in progress (+ its message indexes), write every
         # buffered record and flush the stream; it does not fsync.
-        self._writer.flush()
-        self._file.flush()
-        if self._fsync:
-            os.fsync(self._file.fileno())
+        if self.error is not None:
+            raise self.error
+        try:
+            self._writer.flush()
+            self._file.flush()
+            if self._fsync:
+                os.fsync(self._file.fileno())
+        except OSError as exc:  # ENOSPC, EROFS, EIO ...: kept, so a background flush's is seen
+            self.error = exc
+            raise
         self._pending = 0
+
+    def abandon(self) -> None:
+        """Give the file up after a disk error: close the handle without finishing it (no
+        footer; :func:`recover` reads what was flushed). Idempotent; never raises."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            with contextlib.suppress(Exception):
+                self._final_size = self._file.tell()
+            with contextlib.suppress(Exception):
+                self._file.close()
+            self._pending = 0
 
 
 def _flush_loop(ref: weakref.ref[McapRecorder], stop: threading.Event, period: float) -> None:
@@ -429,7 +465,19 @@ class SegmentedRecorder:
             return self.recorder.path
 
     def close(self) -> None:
-        self.recorder.close()
+        """Finish the current segment; one that failed (a disk error) is only abandoned."""
+        if self.recorder.error is not None:
+            self.recorder.abandon()
+        else:
+            self.recorder.close()
+
+    def reopen(self) -> Path:
+        """After a disk error: abandon the current segment and open the next free one (raises
+        ``OSError`` while the disk is still full / read-only; the old segment stays current)."""
+        with self._lock:
+            self.recorder.abandon()
+            self.recorder = self._open_next()
+            return self.recorder.path
 
     def __enter__(self) -> Self:
         return self

@@ -5,10 +5,17 @@ Zenoh encoding's schema naming the protobuf type) to ``runs/<run>/segment-NNN.mc
 restarted monitor opens the next segment. Heartbeats are tracked so a silent service is
 reported. Every sample also feeds the live dashboard (:mod:`.dashboard`, on 127.0.0.1:9180 by
 default; ``--dashboard-port -1``: none); the recording's size is one of its Prometheus metrics.
+
+A disk error while recording (disk full, read-only file system, I/O error) costs the recording,
+never the monitor: one ERROR line per outage, ``mcap_disk_errors`` and ``mcap_dropped`` (the
+messages not recorded meanwhile) in its heartbeat counters, the failed segment abandoned (its
+flushed part stays readable with ``dagcraft mcap recover``), and every ``RETRY_S`` seconds an
+attempt to open the next segment; when one opens, recording resumes there.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import threading
 import time
@@ -22,6 +29,7 @@ from dagcraft.services.monitor.recorder import SegmentedRecorder
 log = logging.getLogger("dagcraft.monitor")
 
 SILENT_AFTER_S = 5.0
+RETRY_S = 10.0  # after a disk error, seconds between attempts to open a new segment
 
 
 class MonitorService:
@@ -35,6 +43,8 @@ class MonitorService:
         self.rejected = 0
         self._last_sample = time.monotonic()
         self._lock = threading.Lock()
+        self.disk_error: OSError | None = None  # set while the recording is down
+        self._retry_at = 0.0
         self.dashboard = self._start_dashboard()
         self._sub = ctx.bus.subscribe_raw(topics.everything(cfg.run_id), self._on_sample)
         log.info("recording %s to %s", topics.everything(cfg.run_id), self.recorder.path)
@@ -76,10 +86,16 @@ class MonitorService:
             self.recorder.write(
                 key, schema, payload, log_time_ns=time.time_ns(), publish_time_ns=stamp_ns
             )
+        except OSError as exc:
+            self._on_disk_error(exc)
+            self.ctx.count("mcap_dropped")
         except (ValueError, RuntimeError) as exc:
-            self.ctx.count("rejected_record")
-            warn_once(log, ("monitor", key, "record"), "not recorded (%s): %s", key, exc)
-            return
+            if self.disk_error is not None:  # the segment was given up: a dropped message
+                self.ctx.count("mcap_dropped")
+            else:
+                self.ctx.count("rejected_record")
+                warn_once(log, ("monitor", key, "record"), "not recorded (%s): %s", key, exc)
+                return
         if self.dashboard is not None:
             self.dashboard.state.ingest(key, schema, payload, stamp_ns)
         if schema == "dagcraft.v1.Heartbeat":
@@ -92,6 +108,42 @@ class MonitorService:
                 if hb.service in self.silent:
                     self.silent.discard(hb.service)
                     log.info("%s is back", hb.service)
+
+    def _on_disk_error(self, exc: OSError) -> None:
+        """The first disk error of an outage: log it once, count it, give the segment up."""
+        with self._lock:
+            first = self.disk_error is None
+            if first:
+                self.disk_error = exc
+                self._retry_at = time.monotonic() + RETRY_S
+        if not first:
+            return
+        self.ctx.count("mcap_disk_errors")
+        name = errno.errorcode.get(exc.errno or 0, "error")
+        log.error("recording stopped: %s writing %s (%s); the monitor keeps running, messages "
+                  "are counted as mcap_dropped, a new segment is tried every %.0fs",
+                  name, self.recorder.path, exc.strerror or exc, RETRY_S)  # fmt: skip
+        self.recorder.recorder.abandon()
+
+    def retry_recording(self, force: bool = False) -> bool:
+        """While the recording is down, open a new segment when ``RETRY_S`` has passed (or
+        ``force``). Returns whether recording is up."""
+        with self._lock:
+            if self.disk_error is None:
+                return True
+            if not force and time.monotonic() < self._retry_at:
+                return False
+            self._retry_at = time.monotonic() + RETRY_S
+        try:
+            path = self.recorder.reopen()
+        except OSError as exc:
+            self.ctx.count("mcap_reopen_failures")
+            log.debug("new segment not opened yet: %s", exc)
+            return False
+        with self._lock:
+            self.disk_error = None
+        log.info("recording resumed in %s", path)
+        return True
 
     def check_heartbeats(self) -> list[str]:
         now = time.monotonic()
@@ -112,6 +164,12 @@ class MonitorService:
         self.ctx.state = pb.Heartbeat.STATE_RUNNING
         while not self.ctx.stop.wait(0.5):
             self.check_heartbeats()
+            rec = self.recorder.recorder
+            if rec.error is not None and self.disk_error is None:  # a background flush failed
+                self._on_disk_error(rec.error)
+            if not self.retry_recording():
+                self.ctx.state = pb.Heartbeat.STATE_DEGRADED
+                self.ctx.detail = ", ".join(filter(None, [self.ctx.detail, "recording down"]))
             self.ctx.counters["mcap_bytes"] = self.recorder.recorder.bytes_written
 
     def close(self, quiet_s: float = 0.5, max_wait_s: float = 5.0) -> None:
