@@ -242,6 +242,24 @@ def test_trigger_failsafe_on_a_stuck_subtask():
     assert trig.update({**flat(0.0), "wood": 0.9, "pickaxe": 0.97}, 5.0) is None
 
 
+def test_trigger_stays_shut_once_every_subtask_is_mastered():
+    # runs/experiments/mixing_shift_furnace: at 100% completion the plateau gate was open (a flat
+    # 1.0 is a plateau) and a TD-variance blip fired the trigger twice (updates 398, 432); the
+    # second scripted reply changed the planner's goals and the converged policy collapsed.
+    # A plateau at mastery is convergence, not stalled production (5.3.1): nothing to rescue.
+    trig = CriticTrigger(SUBTASKS)
+    for i in range(40):
+        assert trig.update(flat(1.0), calm(i)) is None
+    assert trig.update(flat(1.0), 50.0) is None
+    assert trig.last_gate is None and trig.last_z is not None and trig.last_z > 10
+    assert trig.update({**flat(1.0), "gold": 0.96}, 50.0) is None  # >= 95%: still mastered
+    # one subtask regressing below mastery and stalling there opens the gate again
+    for i in range(20):
+        trig.update({**flat(1.0), "gold": 0.5}, calm(i))
+    res = trig.update({**flat(1.0), "gold": 0.5}, 50.0)
+    assert res is not None and res.stage == "plateau"
+
+
 def test_trigger_respects_the_cooldown():
     trig = CriticTrigger(SUBTASKS)
     for i in range(30):
@@ -597,6 +615,30 @@ def test_board_end_to_end_with_the_scripted_backend():
     # no new reply: the weights stay
     out = board.on_update(u + 2, flat(0.5), [0.1, 0.1], [1.0, 1.0], -0.5)
     assert out["intervention"] is None and out["weights"] == w.tolist()
+
+
+def test_board_leaves_a_mastered_run_alone():
+    # the collapse of mixing_shift_furnace: two scripted interventions at 100% completion moved
+    # the EMA weights to wood = stone 1.51, bridge 0.96, so 2 * w_stone > 3 * w_bridge and agent
+    # 1's goal after the wood flipped from the (cooperative) bridge to stone: a new goal order
+    # for a policy converged on the old one, with lambda_t ~0.2 left to guide it
+    from dagcraft.services.sim.planner import GoalPlanner
+
+    soft = softmax_budget(ScriptedWeights(SPEC).logits)
+    w = np.full(N, 1.0)
+    planner, wood = GoalPlanner(SPEC), SPEC.bits(["wood"])
+    assert [NAMES[g] for g in planner.set_weights(w)[wood]] == ["bridge", "bridge"]
+    for _ in range(2):
+        w = ema(soft, w, 0.2)
+    assert [NAMES[g] for g in planner.set_weights(w)[wood]] == ["bridge", "stone"]
+    # the board, fed a mastered run and TD-variance spikes, asks nothing and keeps its weights
+    board = MixingBoard(SPEC)
+    before = board.weights.copy()
+    for u in range(200):
+        var = 5.0 if u % 30 == 29 else calm(u)
+        out = board.on_update(u, flat(1.0), [0.1, 0.1], [var, var], 41.0)
+        assert out["trigger"] is None and out["intervention"] is None
+    assert np.array_equal(board.weights, before) and board.counters["queries"] == 0
 
 
 def test_board_without_ema_applies_the_softmax_exactly():

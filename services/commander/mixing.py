@@ -109,7 +109,8 @@ class MixingConfig:
     stuck_low: float = 0.05
     """Failsafe gate: a subtask whose completion stays above this ..."""
     stuck_high: float = 0.95
-    """... and below this, changing by at most plateau_eps over 2W updates, opens the gate."""
+    """... and below this, changing by at most plateau_eps over 2W updates, opens the gate.
+    Every subtask at or above it over the last W updates (all mastered) keeps both gates shut."""
     z_sigma: float = 1.5
     """sigma_base of eq. 19: z must exceed z_sigma / max(eta, 0.1)."""
     z_window: int = 100
@@ -357,7 +358,9 @@ class CriticTrigger:
     Stage 1 opens on a plateau (eq. 18: ``|mean(rho, last W) - mean(rho, W before)| < eps``,
     rho = the mean completion rate over ``subtasks`` or a supplied success rate) or on the
     failsafe (some subtask stayed within (stuck_low, stuck_high) and moved by at most eps over
-    the last 2W updates). Stage 2 (eq. 19) fires when the TD-error variance ``var_t`` (mean
+    the last 2W updates); neither opens while every subtask stayed mastered (completion >=
+    ``stuck_high``) over the last W updates: a plateau at the top is convergence, there is
+    nothing to rescue. Stage 2 (eq. 19) fires when the TD-error variance ``var_t`` (mean
     over agents) has ``z = (var_t - mean(H)) / std(H) > z_sigma / max(eta, 0.1)``, H = the
     previous ``z_window`` variances (the current one excluded; std floored at
     1e-6 * max(1, |mean|)). A fire multiplies eta by ``eta_decay`` and closes the trigger for
@@ -399,13 +402,18 @@ class CriticTrigger:
             return None, math.nan, math.nan, ""
         r = np.asarray(self.rho, np.float64)
         older, recent = float(r[:w].mean()), float(r[w:].mean())
+        h = np.stack(self.per_subtask)  # (2W, subtasks)
+        if self.subtasks and bool((h[w:] >= self.cfg.stuck_high).all()):
+            # every subtask mastered over the last W updates: a flat rho at the top is
+            # convergence, not stalled production (5.3.1); an intervention here can only
+            # reorder the goals of a converged policy (docs/decisions.md, Mixing Board)
+            return None, recent, older, ""
         if abs(recent - older) < eps:
             text = (
                 f"plateau: mean success rate {recent:.3f} over the last {w} updates vs "
                 f"{older:.3f} over the {w} before (|change| {abs(recent - older):.3f} < {eps:g})"
             )
             return "plateau", recent, older, text
-        h = np.stack(self.per_subtask)  # (2W, subtasks)
         lo, hi = h.min(axis=0), h.max(axis=0)
         stuck = (lo > self.cfg.stuck_low) & (hi < self.cfg.stuck_high) & (hi - lo <= eps)
         if stuck.any():
