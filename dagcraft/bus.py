@@ -96,6 +96,7 @@ __all__ = [
     "encoding_for",
     "endpoint",
     "free_port",
+    "load_config_file",
     "max_payload_from_env",
     "qos_for",
     "wait_for",
@@ -400,6 +401,60 @@ def zenoh_config(
         raise ValueError(f"Zenoh rejected the config: {e}") from e
 
 
+def _file_endpoints(value: Any, what: str, path: str) -> list[str]:
+    """Endpoints of a loaded config: a list, or Zenoh's per-mode dict of lists."""
+    if value is None:
+        return []
+    values = [v for vs in value.values() for v in vs] if isinstance(value, dict) else value
+    if not isinstance(values, list):
+        raise ValueError(f"{path}: {what} must be a list of tcp/tls HOST:PORT endpoints")
+    try:
+        return [check_endpoint(v) for v in values]
+    except ValueError as e:
+        raise ValueError(f"{path}: {what}: {e}") from None
+
+
+def load_config_file(
+    path: str | os.PathLike[str], *, timeout_s: float | None = None
+) -> zenoh.Config:
+    """A Zenoh config file (JSON5, e.g. ``deploy/zenoh/secure/client-sim.json5``: TLS,
+    user/password) for a dagcraft session, held to the network rule.
+
+    Refused (``ValueError`` naming the file and key, never its secrets): a file Zenoh cannot
+    parse, one that does not set ``scouting/multicast/enabled`` to ``false`` (Zenoh's default is
+    on), a mode other than client/peer, a client without connect endpoints, an endpoint other
+    than ``tcp/``/``tls/HOST:PORT``, gossip without ``multihop: false``. ``timeout_s`` becomes
+    ``connect/timeout_ms`` when the file sets none (how long open() keeps trying the router).
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"Zenoh config file {path} does not exist")
+    try:
+        cfg = zenoh.Config.from_file(path)
+    except zenoh.ZError as e:
+        raise ValueError(f"{path}: Zenoh rejected the config: {e}") from None
+
+    def get(key: str) -> Any:
+        return json.loads(cfg.get_json(key))
+
+    if get("scouting/multicast/enabled") is not False:
+        raise ValueError(f"{path}: scouting/multicast/enabled must be set to false")
+    gossip = get("scouting/gossip") or {}
+    if gossip.get("enabled") is not False and gossip.get("multihop") is not False:
+        raise ValueError(f"{path}: scouting/gossip: disable it, or set multihop to false")
+    mode = get("mode")
+    if mode not in ("client", "peer"):
+        raise ValueError(f"{path}: mode must be 'client' or 'peer' for a dagcraft service, "
+                         f"not {mode!r}")  # fmt: skip
+    connect = _file_endpoints(get("connect/endpoints"), "connect/endpoints", path)
+    _file_endpoints(get("listen/endpoints"), "listen/endpoints", path)
+    if mode == "client" and not connect:
+        raise ValueError(f"{path}: a client needs connect/endpoints (its router)")
+    if timeout_s is not None and get("connect/timeout_ms") is None:
+        cfg.insert_json5("connect/timeout_ms", str(max(1, round(timeout_s * 1000))))
+    return cfg
+
+
 # --------------------------------------------------------------------------- helpers
 
 
@@ -627,8 +682,15 @@ class Bus:
         max_payload_bytes: int | None = None,
         extra: Mapping[str, Any] | None = None,
         name: str | None = None,
+        config_file: str | os.PathLike[str] | None = None,
     ) -> Bus:
         """Open a bus connected to the router at ``router`` (``tcp/HOST:PORT`` or a port).
+
+        ``config_file``: open the bus from that Zenoh config file instead (multi-host: TLS,
+        user/password; see :func:`load_config_file`, which holds it to the network rule);
+        its endpoints name the router, ``router``, ``mode``, ``listen`` and ``extra`` are
+        ignored. A refused login or an unreachable router is a ``ConnectionError`` naming the
+        file and its endpoints (never the password).
 
         ``client`` (default): all traffic goes through the router; Zenoh retries the connection
         for ``timeout_s`` (the router may still be starting) and a ``ConnectionError`` names the
@@ -636,6 +698,20 @@ class Bus:
         loopback port) and, with gossip, connects directly to the other peers the router knows;
         it waits up to ``timeout_s`` for the router link, then raises ``ConnectionError``.
         """
+        if config_file is not None:
+            if timeout_s <= 0:
+                raise ValueError("timeout_s must be positive")
+            config = load_config_file(config_file, timeout_s=timeout_s)
+            eps = ", ".join(json.loads(config.get_json("connect/endpoints")) or []) or "-"
+            label = name or f"file:{os.fspath(config_file)}"
+            try:
+                return cls(config, max_payload_bytes=max_payload_bytes, name=label)
+            except ConnectionError as e:
+                raise ConnectionError(
+                    f"could not connect with Zenoh config {os.fspath(config_file)} to {eps} "
+                    f"within {timeout_s:g} s: no router answered, or it refused the login "
+                    f"(user/password) or the TLS handshake ({e.__cause__ or e})"
+                ) from e
         ep = endpoint(router) if isinstance(router, int) else check_endpoint(router)
         if mode not in ("client", "peer"):
             raise ValueError(f"mode {mode!r} is not 'client' or 'peer'")
@@ -994,6 +1070,15 @@ class Bus:
             }
 
     # ----------------------------------------------------------------- closing
+
+    def close_subscriptions(self) -> None:
+        """Undeclare every subscriber (waiting for running callbacks) but keep publishing:
+        a service calls this before its final heartbeat, so the counters it reports include
+        every message its callbacks published."""
+        with self._lock:
+            subscriptions, self._subscriptions = self._subscriptions, []
+        for s in subscriptions:
+            s.close()
 
     def close(self) -> None:
         """Undeclare every subscriber and publisher and close the session (idempotent)."""

@@ -74,6 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="join an external Zenoh router (tcp/HOST:PORT) instead of starting one",
     )
+    p.add_argument(
+        "--zenoh-config", default=None, metavar="PATH",
+        help="open every bus from a Zenoh config file, {service} = sim/learner/commander/monitor/"
+        "launcher (multi-host: deploy/zenoh/secure/client-{service}.json5; default "
+        "$DAGCRAFT_ZENOH_CONFIG)",
+    )  # fmt: skip
     p.add_argument("--run-id", default=None, help="run id (default: the config's name)")
     p.add_argument("--run-dir", type=Path, default=None)
     p.add_argument("--total-steps", type=int, default=None)
@@ -199,6 +205,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-seconds", type=float, default=None, help="stop the replay after this")
     p.add_argument("--no-reflection", action="store_true")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p = bsub.add_parser(
+        "soak", help="the service stack for N minutes: memory per process, messages lost"
+    )
+    from dagcraft.soak import add_arguments as add_soak_arguments
+
+    add_soak_arguments(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
     from dagcraft.finetune.cli import add_parser as add_finetune  # `dagcraft finetune ...`
 
     add_finetune(sub)
@@ -269,6 +282,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             cfg, metrics_host=args.metrics_host, metrics_port=args.metrics_port,
             dashboard_port=args.dashboard_port,
             tensorboard=str(args.tensorboard) if args.tensorboard else None,
+            zenoh_config=args.zenoh_config,
         )  # fmt: skip
         return up(cfg, connect=args.connect, restart=args.restart)
 
@@ -402,6 +416,11 @@ def _dispatch(args: argparse.Namespace) -> int:
 
     if args.command == "bench" and args.bench == "commander":
         return _bench_commander(args)
+
+    if args.command == "bench" and args.bench == "soak":
+        from dagcraft.soak import run_from_args
+
+        return run_from_args(args, json_out=args.json)
 
     if args.command == "bench" and args.bench == "sim":
         from dagcraft.bench import bench_sim

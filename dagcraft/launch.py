@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from dagcraft import topics
 from dagcraft.bus import Bus, Router
 from dagcraft.proto import pb
-from dagcraft.service import TOKEN_ENV, ServiceConfig, control_token
+from dagcraft.service import TOKEN_ENV, ServiceConfig, control_token, open_bus
 
 log = logging.getLogger("dagcraft.launch")
 
@@ -48,6 +48,8 @@ def members(cfg: ServiceConfig) -> list[Member]:
     if cfg.learner_threads is not None:
         common += ["--learner-threads", str(cfg.learner_threads)]
     common += ["--metrics-host", cfg.metrics_host]
+    if cfg.zenoh_config:  # a template: each service opens its own client-{service}.json5
+        common += ["--zenoh-config", cfg.zenoh_config]
     monitor = [*common, *_port_arg("--dashboard-port", cfg.dashboard_port)]
     learner = common + (["--resume"] if cfg.resume else [])
     if cfg.tensorboard:
@@ -131,7 +133,7 @@ def up(cfg: ServiceConfig, *, connect: str | None = None, ready_timeout_s: float
     unexpectedly (exit 1, after stopping the rest) or Ctrl-C (exit 130)."""
     with ExitStack() as stack:
         cfg = _with_router(stack, with_token(cfg), connect)
-        bus = stack.enter_context(Bus.connect(cfg.connect, mode="client", name="launcher"))
+        bus = stack.enter_context(open_bus(cfg, "launcher"))  # its Zenoh config file, if any
         watch = HeartbeatWatch(bus, cfg.run_id)
         stack.callback(watch.close)
         procs: dict[str, subprocess.Popen] = {}

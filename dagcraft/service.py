@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hmac
+import json
 import logging
 import os
 import signal
@@ -68,6 +69,12 @@ class ServiceConfig:
     """Monitor: the dashboard's port: None = 9180, 0 = a free port, negative = no dashboard."""
     tensorboard: str | None = None
     """Learner: also write the training statistics as TensorBoard event files to this folder."""
+    zenoh_config: str | None = None
+    """Zenoh config file (JSON5) to open the bus from instead of connecting to ``connect``
+    (multi-host: TLS + user/password, ``deploy/zenoh/secure/client-<user>.json5``); default
+    ``$DAGCRAFT_ZENOH_CONFIG``. ``{service}`` in the path becomes the service kind (``sim``,
+    ``learner``, ``commander``, ``monitor``, ``launcher``). The file names the router; it must
+    turn multicast scouting off (checked)."""
 
     def train_config(self) -> TrainConfig:
         cfg = load_config(self.config)
@@ -112,7 +119,7 @@ class ServiceContext:
         self.obeys_broadcast_stop = obeys_broadcast_stop
         self.stop = stop or threading.Event()
         self.started = time.monotonic()
-        self.bus = bus or Bus.connect(cfg.connect, mode="client", name=name)
+        self.bus = bus or open_bus(cfg, name)
         self._own_bus = bus is None
         self.state = pb.Heartbeat.STATE_STARTING
         self.counters: dict[str, int] = {}
@@ -129,6 +136,7 @@ class ServiceContext:
         )
         self.control_handlers: list = []  # callables(msg) for commands other than STOP
         self._control = self.bus.subscribe(topics.CONTROL.key(cfg.run_id), self._on_control)
+        self._memprofile = MemoryProfile.from_env(name)
 
     def _serve_metrics(self) -> None:
         """Start /metrics; a port that cannot be bound costs the metrics, not the service."""
@@ -187,6 +195,8 @@ class ServiceContext:
     def _heartbeat_loop(self) -> None:
         while True:
             self.heartbeat()
+            if self._memprofile is not None:
+                self._memprofile.maybe_sample(self.queue_depth)
             if self.stop.wait(self.cfg.heartbeat_s):
                 return
 
@@ -215,6 +225,12 @@ class ServiceContext:
             signal.signal(sig, lambda *_: self.stop.set())
 
     def close(self) -> None:
+        # Stop receiving first: callbacks that publish (the commander answers inline) would
+        # otherwise keep publishing after the final heartbeat and its counters would lag.
+        if self._own_bus:
+            self.bus.close_subscriptions()
+        else:
+            self._control.close()
         self.state = pb.Heartbeat.STATE_STOPPING
         self.heartbeat()
         self.stop.set()
@@ -255,6 +271,125 @@ def service_entry(name: str, main, doc: str | None) -> None:
     """``python -m dagcraft.services.<name>.service``: logging, arguments, exit code."""
     setup_logging(name)
     raise SystemExit(main(parse_service_args(doc)))
+
+
+ZENOH_CONFIG_ENV = "DAGCRAFT_ZENOH_CONFIG"
+
+
+def zenoh_config_path(cfg: ServiceConfig, name: str) -> str | None:
+    """The Zenoh config file of service ``name`` (``sim-0`` -> kind ``sim``): ``cfg.zenoh_config``
+    or ``$DAGCRAFT_ZENOH_CONFIG``, with ``{service}`` replaced by the kind; None: connect to
+    ``cfg.connect`` with the generated loopback client config."""
+    template = cfg.zenoh_config or os.environ.get(ZENOH_CONFIG_ENV) or None
+    if template is None:
+        return None
+    kind = name.split("-", 1)[0]
+    return template.replace("{service}", kind)
+
+
+def open_bus(cfg: ServiceConfig, name: str) -> Bus:
+    """The bus of service ``name``: from its Zenoh config file when one is configured (see
+    :func:`zenoh_config_path`), else a client of ``cfg.connect``."""
+    path = zenoh_config_path(cfg, name)
+    if path is not None:
+        log.info("%s: opening the bus from Zenoh config %s", name, path)
+        return Bus.connect(cfg.connect, name=name, config_file=path)
+    return Bus.connect(cfg.connect, mode="client", name=name)
+
+
+MEMPROFILE_ENV = "DAGCRAFT_MEMPROFILE"
+
+
+def rss_kib(pid: int | str = "self") -> int | None:
+    """Resident memory (VmRSS) of a process in KiB, from /proc (None where unreadable)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def mallinfo() -> dict[str, int]:
+    """glibc's ``mallinfo2()`` in KiB: ``in_use`` (allocated by malloc, native code included),
+    ``free`` (held by malloc's arenas but free: fragmentation or not yet trimmed), ``mmapped``."""
+    import ctypes
+
+    class _Info(ctypes.Structure):
+        _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks",
+                    "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]  # fmt: skip
+
+    try:
+        fn = ctypes.CDLL(None).mallinfo2
+    except (OSError, AttributeError):
+        return {}
+    fn.restype = _Info
+    i = fn()
+    return {"in_use": i.uordblks // 1024, "free": i.fordblks // 1024, "mmapped": i.hblkhd // 1024}
+
+
+def smaps_rss() -> dict[str, int]:
+    """Resident KiB of this process by mapping kind: heap, anon (malloc arenas, mmaps), shm, files."""
+    out: dict[str, int] = {}
+    kind = "anon"
+    try:
+        for line in Path("/proc/self/smaps").read_text().splitlines():
+            head = line.split()
+            if head and "-" in head[0] and len(head) >= 5:
+                path = head[5] if len(head) > 5 else ""
+                kind = ("heap" if path == "[heap]" else "anon" if not path or path.startswith("[anon")
+                        else "shm" if path.startswith("/dev/shm") or "SYSV" in path
+                        else "stack" if path.startswith("[stack") else "file")  # fmt: skip
+            elif head and head[0] == "Rss:":
+                out[kind] = out.get(kind, 0) + int(head[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return out
+
+
+class MemoryProfile:
+    """Diagnostic (opt-in: ``$DAGCRAFT_MEMPROFILE=DIR`` or ``DIR,learner,sim`` for only the
+    services whose names start with those): every ``every_s`` seconds the heartbeat thread
+    appends one JSON line to ``DIR/<service>.memory.jsonl``: RSS, the Python heap traced by
+    ``tracemalloc`` (current, peak) and its 15 largest allocation sites, glibc's malloc
+    counters, RSS by mapping kind, and the service's queue depth. Python-heap flat while RSS grows = native memory (torch, malloc
+    arenas, Zenoh), not a Python object kept alive. tracemalloc slows allocation: diagnosis only.
+    """
+
+    def __init__(self, name: str, folder: Path, every_s: float = 10.0):
+        import tracemalloc
+
+        self.tracemalloc = tracemalloc
+        self.path = folder / f"{name}.memory.jsonl"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.every_s, self.next = every_s, time.monotonic() + every_s
+        tracemalloc.start(1)
+
+    @classmethod
+    def from_env(cls, name: str) -> MemoryProfile | None:
+        folder, *only = os.environ.get(MEMPROFILE_ENV, "").split(",")
+        if not folder or (only and not any(name.startswith(o) for o in only)):
+            return None
+        return cls(name, Path(folder))
+
+    def maybe_sample(self, queue_depth: int = 0) -> None:
+        now = time.monotonic()
+        if now < self.next:
+            return
+        self.next = now + self.every_s
+        try:
+            tm = self.tracemalloc
+            cur, peak = tm.get_traced_memory()
+            top = tm.take_snapshot().statistics("lineno")[:15]
+            line = {"t": time.time(), "rss_kib": rss_kib(), "traced_kib": cur // 1024,
+                    "traced_peak_kib": peak // 1024, "queue_depth": queue_depth,
+                    "malloc": mallinfo(), "maps": smaps_rss(),
+                    "top": [[str(s.traceback[0]), s.size // 1024, s.count] for s in top]}  # fmt: skip
+            with self.path.open("a") as f:
+                f.write(json.dumps(line) + "\n")
+        except Exception as exc:  # a diagnostic never costs the service
+            log.debug("memory profile sample failed: %s", exc)
 
 
 TOKEN_ENV = "DAGCRAFT_TOKEN"

@@ -204,3 +204,87 @@ def test_every_listener_binds_loopback_by_default(tmp_path: Path) -> None:
         finally:
             ctx.close()
         assert peer is not None
+
+
+# ---- a real service opens its bus from its Zenoh config file (ServiceConfig.zenoh_config) ------
+
+
+def _service_config_file(pki: Path, router: str, tmp: Path, user: str, password: str) -> Path:
+    path = tmp / f"client-{user}.json5"
+    path.write_text(GEN.secure_client(user, router, password, secrets_dir=str(pki)))
+    return path
+
+
+def _inventory_report(run_id: str) -> pb.InventoryReport:
+    """Two envs just reset (empty inventories): every agent asks for an option."""
+    from dagcraft.services.learner.config import load_config
+    from dagcraft.world import load_world
+
+    spec = load_world(load_config(str(ROOT / "configs" / "hrl_oracle.yaml")).world)
+    k, a, n = 2, spec.n_agents, len(spec.items)
+    return pb.InventoryReport(worker=0, n_agents=a, n_items=n, env_ids=[0, 1], request_ids=[1, 2],
+                              inventory=[0] * (k * n), options=[0] * (k * a),
+                              option_age=[0] * (k * a), triggers=[pb.TRIGGER_RESET] * (k * a))  # fmt: skip
+
+
+def test_a_service_connects_through_the_secure_router_with_its_config(
+    pki: Path, router: str, tmp_path: Path
+) -> None:
+    """The commander service (its real ``main``, in a thread) opens its bus from its
+    ``client-commander.json5`` (TLS + its user) and answers a sim's report over the router."""
+    import threading
+
+    from dagcraft.service import ServiceConfig
+    from dagcraft.services.commander.service import main as commander_main
+
+    passwords = json.loads((pki / "passwords.json").read_text())
+    for user in ("commander", "sim"):
+        _service_config_file(pki, router, tmp_path, user, passwords[user])
+    template = str(tmp_path / "client-{service}.json5")
+    cfg = ServiceConfig(config=str(ROOT / "configs" / "hrl_oracle.yaml"), run_id="sec",
+                        run_dir=str(tmp_path / "run"), zenoh_config=template,
+                        connect="tcp/127.0.0.1:1", metrics_port=-1)  # fmt: skip
+    report = _inventory_report("sec")
+    stop, rc = threading.Event(), []
+    thread = threading.Thread(target=lambda: rc.append(commander_main(cfg, stop)), daemon=True)
+    with Bus.connect("tcp/127.0.0.1:1", config_file=tmp_path / "client-sim.json5",
+                     timeout_s=5.0, name="sim-0") as sim:  # fmt: skip
+        answers: list[pb.OptionAssignment] = []
+        sim.subscribe(topics.ASSIGNMENT.key("sec", worker=0), lambda k, m: answers.append(m))
+        thread.start()
+        try:
+            key = topics.INVENTORY.key("sec", worker=0)
+            assert wait_for(lambda: (sim.publish(key, report), answers)[1], 30.0, 0.2), rc
+        finally:
+            stop.set()
+            thread.join(15.0)
+    assert not thread.is_alive() and rc == [0]
+    assert list(answers[0].env_ids) == list(report.env_ids)
+
+
+def test_a_service_with_a_wrong_password_cannot_connect(
+    pki: Path, router: str, tmp_path: Path
+) -> None:
+    from dagcraft.service import ServiceConfig, ServiceContext
+
+    _service_config_file(pki, router, tmp_path, "commander", "not-the-password")
+    cfg = ServiceConfig(zenoh_config=str(tmp_path / "client-{service}.json5"), run_id="sec",
+                        run_dir=str(tmp_path), metrics_port=-1)  # fmt: skip
+    with pytest.raises(ConnectionError) as info:
+        ServiceContext("commander", cfg)
+    text = str(info.value)
+    assert "client-commander.json5" in text and "refused the login" in text
+    assert "not-the-password" not in text  # no secret in the error
+
+
+def test_a_config_file_with_multicast_scouting_is_refused(tmp_path: Path) -> None:
+    cfg = json.loads(GEN.secure_client("sim", "tls/127.0.0.1:7447", "x", secrets_dir="/nope"))
+    for value in (True, None):
+        if value is None:
+            del cfg["scouting"]["multicast"]  # Zenoh's default is on: not saying is refused too
+        else:
+            cfg["scouting"]["multicast"]["enabled"] = value
+        path = tmp_path / "bad.json5"
+        path.write_text(json.dumps(cfg))
+        with pytest.raises(ValueError, match="multicast"):
+            Bus.connect("tcp/127.0.0.1:1", config_file=path)

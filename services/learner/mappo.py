@@ -9,6 +9,7 @@ are skipped and the early stop is counted. Paused transitions (mask False) are l
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -22,6 +23,12 @@ from dagcraft.services.learner.networks import Actor, Critic
 from dagcraft.services.sim.core import N_ACTIONS
 from dagcraft.world import WorldSpec
 
+# oneDNN and PyTorch's ideep layer keep one cached kernel per matmul shape (1,024 entries each by
+# default, several hundred KiB apiece with bf16): bound both unless the user set them. Read
+# lazily at the first matmul, so setting them here (before any update) takes effect.
+for _var in ("ONEDNN_PRIMITIVE_CACHE_CAPACITY", "LRU_CACHE_CAPACITY"):
+    os.environ.setdefault(_var, "256")
+
 
 def native_bf16() -> bool:
     """Whether this CPU multiplies bfloat16 natively (else autocast would be slower)."""
@@ -29,6 +36,25 @@ def native_bf16() -> bool:
     return bool(getattr(cpu, "_is_avx512_bf16_supported", lambda: False)()) or bool(
         getattr(cpu, "_is_amx_tile_supported", lambda: False)()
     )
+
+
+#: Minibatch sizes are rounded down to a multiple of this (see :func:`minibatch_size`).
+MB_QUANTUM = 64
+
+
+def minibatch_size(size: int, num_minibatches: int) -> int:
+    """``size // num_minibatches`` rounded down to a multiple of :data:`MB_QUANTUM` (when that
+    leaves at least one quantum).
+
+    Why: paused transitions are masked out, so the sample count differs every update; with
+    bf16 autocast, oneDNN builds and caches kernels per matmul shape, and a new minibatch shape
+    every update grew the learner's native memory by 4-7 MiB per update (measured in the soak,
+    Python heap flat; bounded only by the caches' 1,024 entries each, GiBs). A quantum of 64 leaves at most ``4096 / 64 = 64`` shapes
+    per minibatch count; an epoch leaves out fewer than ``num_minibatches * 64`` random
+    samples (a different random set every epoch).
+    """
+    mb = max(1, size // num_minibatches)
+    return mb - mb % MB_QUANTUM if mb >= MB_QUANTUM else mb
 
 
 class MAPPOLearner:
@@ -81,7 +107,7 @@ class MAPPOLearner:
         b_val = torch.from_numpy(values[:-1].reshape(-1, a)[real])
         b_crit = crit_in[:-1].reshape(t_len * n, -1)[torch.from_numpy(real)]
         size = b_obs.shape[0]
-        mb_size = max(1, size // cfg.num_minibatches)
+        mb_size = minibatch_size(size, cfg.num_minibatches)
 
         kls, clipfracs, early_stop, epochs_run = [], [], False, 0
         pg_l = v_l = ent = torch.zeros(())
