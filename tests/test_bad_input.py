@@ -176,8 +176,12 @@ def test_bad_input_on_every_topic(
                                     if name != "heartbeat" else pb.Frame().SerializeToString(),
                                     other)  # fmt: skip
                     bus.publish_raw(key, b"\x00" * (LIMIT + 1), topic.message)  # oversized
-                    bus.session.put(key, b"hello", encoding="text/plain",  # foreign encoding
-                                    congestion_control=zenoh.CongestionControl.BLOCK)
+                    bus.session.put(
+                        key,
+                        b"hello",
+                        encoding="text/plain",  # foreign encoding
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                    )
             for name, (msg, _) in _invalid_but_well_typed().items():
                 for _ in range(REPEAT):
                     bus.publish(keys[name], msg)
