@@ -6,6 +6,9 @@
 # So: LoRA only on the top 6 decoder layers (backpropagation stops there), 128 distinct training
 # examples (the first 128 of the shuffled training set, every phase represented), batch 1 x 2
 # (64 optimizer steps) and a higher learning rate to learn from so few.
+# Measured (docs/benchmarks.md): 80 min on the shared machine (~20 min of 2-core CPU time);
+# it learns the reply format (eval loss 1.29 -> 0.19) but NOT the decision: 0/12 exact match.
+# Treat it as a smoke test of the real-model path, not as a usable commander.
 name: smollm2-cpu
 base_model: smollm2
 dataset_n: 1200
