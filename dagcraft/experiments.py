@@ -259,6 +259,8 @@ class InProcessRecording:
         worker.collect = recorded_collect
 
     def _answerer(self, trainer):
+        from dagcraft.services.commander.service import query_log_msg
+
         commander, worker, spec = trainer.commander, trainer.worker, trainer.spec
 
         def answer(req):
@@ -275,11 +277,17 @@ class InProcessRecording:
                 ans, spec, run_id=self.run_id, sender="commander-0", latency_s=latency,
                 reasoning=commander.backend.name,
             ), "commander-0", worker=0)  # fmt: skip
-            self.write(topics.QUERY_LOG, pb.CommanderQueryLog(
-                request_id=int(req.request_ids[0]) if len(req.request_ids) else 0,
-                kind=pb.CommanderQueryLog.KIND_ASSIGNMENT, backend=commander.backend.name,
-                latency_s=latency, n_envs_served=len(ans.env_ids), n_states=int(ans.n_states),
-            ), "commander-0")  # fmt: skip
+            first_id = int(req.request_ids[0]) if len(req.request_ids) else 0
+            drain = getattr(commander.backend, "drain_records", None)
+            if drain is not None:  # an LLM: one entry per backend call, cache hit or fallback
+                for rec in drain():  # (the same messages the commander service publishes)
+                    self.write(topics.QUERY_LOG, query_log_msg(rec, first_id), "commander-0")
+            else:
+                self.write(topics.QUERY_LOG, pb.CommanderQueryLog(
+                    request_id=first_id, kind=pb.CommanderQueryLog.KIND_ASSIGNMENT,
+                    backend=commander.backend.name, latency_s=latency,
+                    n_envs_served=len(ans.env_ids), n_states=int(ans.n_states),
+                ), "commander-0")  # fmt: skip
             return ans.env_ids, ans.request_ids, ans.options
 
         return answer

@@ -169,8 +169,8 @@ def load_run(run_dir: Path) -> RunData:
             elif isinstance(msg, pb.CommanderQueryLog):
                 if msg.kind == pb.CommanderQueryLog.KIND_WEIGHTS:
                     run.weight_queries += 1
-                else:
-                    run.backend_calls += 1
+                else:  # a cache hit answered without calling the backend
+                    run.backend_calls += not msg.cache_hit
                     run.states_asked += msg.n_states
             elif isinstance(msg, pb.EpisodeSummary):
                 run.episodes_recorded += 1

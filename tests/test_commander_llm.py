@@ -227,7 +227,8 @@ def test_invalid_replies_are_cached_as_their_fallback_unless_disabled():
     backend = LLMBackend(SPEC, client, LLMSettings(repair=False))
     first, again = backend.decide([state()])[0], backend.decide([state()])[0]
     assert len(client.calls) == 1 and again.options == first.options
-    assert again.source == SOURCE_CACHE and backend.counters["fallbacks"] == 2
+    assert again.source == SOURCE_FALLBACK and backend.counters["fallbacks"] == 2
+    assert backend.drain_records()[-1].cache_hit
     client = ScriptedClient(["garbage"])
     backend = LLMBackend(SPEC, client, LLMSettings(repair=False, cache_invalid=False))
     backend.decide([state()])

@@ -298,7 +298,9 @@ class LLMBackend:
                                              msgs[-1]["content"], cache_hit=True,
                                              reasoning=hit.get("reasoning", ""), fallback=fell_back,
                                              parsed_json=json.dumps(hit["options"])))  # fmt: skip
-                    return Decision(opts, SOURCE_CACHE, hit.get("reasoning", ""))
+                    # a cached fallback is still a fallback (the report counts those)
+                    source = SOURCE_FALLBACK if fell_back else SOURCE_CACHE
+                    return Decision(opts, source, hit.get("reasoning", ""))
         if not self.breaker.allow():
             self.counters["breaker_open_skips"] += 1
             return self._fallback(st, msgs, "the backend's circuit breaker is open")
