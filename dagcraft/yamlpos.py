@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+import re
+import types
+import typing
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -108,3 +112,61 @@ def load_file(path: str | Path) -> Located:
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{path}: not UTF-8 text") from exc
     return load_text(text, source=str(path))
+
+
+# ---- typed configs: YAML mapping -> dataclass -----------------------------------------------------
+
+
+def build_dataclass(doc: Located, cls, data: Any = None, path: Path_ = ()):
+    """``cls`` from the mapping ``data`` (default: the whole document), checking every key and
+    type against the dataclass's fields (nested dataclasses, ``list[T]``, optional fields);
+    errors are :class:`ConfigError` naming the file, line and key. A dataclass's own checks
+    (``__post_init__`` raising ValueError/TypeError) are reported at the key they name."""
+    data = doc.data if data is None and not path else data
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise doc.error(path, f"expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        if key not in names:
+            raise doc.error((*path, key), f"unknown key (allowed: {', '.join(sorted(names))})")
+        kwargs[key] = _coerce(doc, (*path, key), value, hints[key])
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as exc:  # a section's own checks (__post_init__)
+        # name the key the message is about when it names one (the line is the key's)
+        text = str(exc)
+        named = [k for k in kwargs if re.search(rf"\b{re.escape(str(k))}\b", text)]
+        raise doc.error((*path, named[0]) if named else path, text) from None
+
+
+def _coerce(doc: Located, path: Path_, value: Any, hint: Any) -> Any:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(hint)
+        if value is None and type(None) in args:
+            return None
+        hint = next(a for a in args if a is not type(None))
+        origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint):
+        return build_dataclass(doc, hint, value, path)
+    if origin is list:
+        if not isinstance(value, list):
+            raise doc.error(path, f"expected a list, got {value!r}")
+        (item,) = typing.get_args(hint)
+        return [_coerce(doc, (*path, i), v, item) for i, v in enumerate(value)]
+    checks = {
+        bool: (lambda v: isinstance(v, bool), "true or false"),
+        int: (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
+        float: (lambda v: isinstance(v, int | float) and not isinstance(v, bool), "a number"),
+        str: (lambda v: isinstance(v, str), "a string"),
+    }
+    if hint in checks:
+        ok, what = checks[hint]
+        if not ok(value):
+            raise doc.error(path, f"expected {what}, got {value!r}")
+        return float(value) if hint is float else value
+    return value  # dict and Any fields: their section's own checks validate them

@@ -5,15 +5,11 @@
 
 from __future__ import annotations
 
-import dataclasses
-import types
-import typing
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
 
-from dagcraft.yamlpos import ConfigError, Located, load_file, load_text
+from dagcraft.yamlpos import ConfigError, Located, build_dataclass, load_file, load_text
 
 TINY = "tiny"
 """The base-model name that means the tiny random Qwen2 built by ``finetune/tiny.py``."""
@@ -170,50 +166,8 @@ class FinetuneConfig:
                 raise ConfigError(f"config: {key}: {msg}")
 
 
-def _coerce(doc: Located, path: tuple, value: Any, hint: Any) -> Any:
-    origin = typing.get_origin(hint)
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(hint)
-        if value is None and type(None) in args:
-            return None
-        hint = next(a for a in args if a is not type(None))
-        origin = typing.get_origin(hint)
-    if origin is list:
-        if not isinstance(value, list):
-            raise doc.error(path, f"expected a list, got {value!r}")
-        (item,) = typing.get_args(hint)
-        return [_coerce(doc, (*path, i), v, item) for i, v in enumerate(value)]
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise doc.error(path, f"expected true or false, got {value!r}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise doc.error(path, f"expected an integer, got {value!r}")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise doc.error(path, f"expected a number, got {value!r}")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise doc.error(path, f"expected a string, got {value!r}")
-        return value
-    raise TypeError(f"unsupported config type {hint}")  # a bug here, not in the file
-
-
 def parse_config(doc: Located) -> FinetuneConfig:
-    data = doc.data if doc.data is not None else {}
-    if not isinstance(data, dict):
-        raise doc.error((), f"expected a mapping, got {data!r}")
-    hints = typing.get_type_hints(FinetuneConfig)
-    names = {f.name for f in dataclasses.fields(FinetuneConfig)}
-    kwargs = {}
-    for key, value in data.items():
-        if key not in names:
-            raise doc.error((key,), f"unknown key (allowed: {', '.join(sorted(names))})")
-        kwargs[key] = _coerce(doc, (key,), value, hints[key])
-    cfg = FinetuneConfig(**kwargs)
+    cfg = build_dataclass(doc, FinetuneConfig)
     try:
         cfg.validate()
     except ConfigError as exc:

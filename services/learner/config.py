@@ -8,15 +8,12 @@ an unknown key in a config file is an error naming the file, line and key.
 from __future__ import annotations
 
 import dataclasses
-import re
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from dagcraft.services.commander.mixing import MixingConfig
-from dagcraft.yamlpos import ConfigError, Located, load_file, load_text
+from dagcraft.yamlpos import ConfigError, Located, build_dataclass, load_file, load_text
 
 
 @dataclass
@@ -219,61 +216,8 @@ class TrainConfig:
                 raise ConfigError(f"config: {key}: {msg}")
 
 
-def _hints(cls) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
-
-
-def _coerce(doc: Located, path: tuple, value: Any, hint: Any) -> Any:
-    origin = typing.get_origin(hint)
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(hint)
-        if value is None and type(None) in args:
-            return None
-        hint = next(a for a in args if a is not type(None))
-    if dataclasses.is_dataclass(hint):
-        return _build(doc, path, value, hint)
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise doc.error(path, f"expected true or false, got {value!r}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise doc.error(path, f"expected an integer, got {value!r}")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise doc.error(path, f"expected a number, got {value!r}")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise doc.error(path, f"expected a string, got {value!r}")
-        return value
-    return value
-
-
-def _build(doc: Located, path: tuple, data: Any, cls):
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise doc.error(path, f"expected a mapping, got {data!r}")
-    hints = _hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for key, value in data.items():
-        if key not in names:
-            raise doc.error((*path, key), f"unknown key (allowed: {', '.join(sorted(names))})")
-        kwargs[key] = _coerce(doc, (*path, key), value, hints[key])
-    try:
-        return cls(**kwargs)
-    except (ValueError, TypeError) as exc:  # a section's own checks (__post_init__)
-        # name the key the message is about when it names one (the line is the key's)
-        text = str(exc)
-        named = [k for k in kwargs if re.search(rf"\b{re.escape(str(k))}\b", text)]
-        raise doc.error((*path, named[0]) if named else path, text) from None
-
-
 def parse_config(doc: Located) -> TrainConfig:
-    cfg = _build(doc, (), doc.data, TrainConfig)
+    cfg = build_dataclass(doc, TrainConfig)
     try:
         cfg.validate()
     except ConfigError as exc:
