@@ -13,7 +13,6 @@ from dagcraft.finetune.tiny import build_tiny_model
 from dagcraft.services.commander import hf
 from dagcraft.services.commander.core import SOURCE_FALLBACK, State
 from dagcraft.services.commander.llm import (
-    ClientSettings,
     HFClient,
     LLMBackend,
     LLMSettings,
@@ -21,6 +20,7 @@ from dagcraft.services.commander.llm import (
 )
 from dagcraft.services.commander.mixing import parse_weights_reply, situation_report
 from dagcraft.services.commander.replies import parse_assignment
+from dagcraft.services.learner.config import CommanderConfig
 from dagcraft.services.sim.options import NONE, STALE, SUCCESS
 from dagcraft.world import load_world
 
@@ -56,7 +56,7 @@ def test_token_trie_lists_continuations_and_ends():
 
 @pytest.mark.parametrize("reflection", [True, False])
 def test_every_tiny_model_reply_parses_as_json_with_allowed_names(tiny, reflection):
-    client = HFClient(ClientSettings(model=tiny, reasoning_tokens=6))
+    client = HFClient(CommanderConfig(model=tiny, reasoning_tokens=6))
     backend = LLMBackend(SPEC, client, LLMSettings(reflection=reflection, repair=False))
     decisions = backend.decide(STATES)
     records = backend.drain_records()
@@ -74,7 +74,7 @@ def test_every_tiny_model_reply_parses_as_json_with_allowed_names(tiny, reflecti
 
 
 def test_feasible_constraint_leaves_nothing_to_fall_back_on(tiny):
-    client = HFClient(ClientSettings(model=tiny, reasoning_tokens=0))
+    client = HFClient(CommanderConfig(model=tiny, reasoning_tokens=0))
     backend = LLMBackend(SPEC, client, LLMSettings(constrain="feasible"))
     decisions = backend.decide(STATES)
     assert all(d.source != SOURCE_FALLBACK for d in decisions)
@@ -84,7 +84,7 @@ def test_feasible_constraint_leaves_nothing_to_fall_back_on(tiny):
 
 
 def test_weight_query_reply_parses_with_every_key(tiny):
-    asker = WeightsAsker(HFClient(ClientSettings(model=tiny, reasoning_tokens=4)))
+    asker = WeightsAsker(HFClient(CommanderConfig(model=tiny, reasoning_tokens=4)))
     prompt = situation_report(
         SPEC, trigger="plateau", completion={s.name: 0.2 for s in SPEC.subtasks}, td_mean=0.1,
         td_var=0.3, weights=[1.0] * len(SPEC.targets), memory=[],
@@ -102,7 +102,7 @@ def test_weight_query_reply_parses_with_every_key(tiny):
 def test_real_smollm2_answers_a_real_state_with_a_valid_assignment():
     """SmolLM2-135M-Instruct (the real pretrained model): the first use converts the GGUF to a
     cached transformers copy (~25-40 s), then a constrained query takes seconds on 2 cores."""
-    client = HFClient(ClientSettings(reasoning_tokens=12))
+    client = HFClient(CommanderConfig(reasoning_tokens=12))
     backend = LLMBackend(SPEC, client, LLMSettings(repair=False))
     st = STATES[1]  # wood and stone had: CRAFT_PICKAXE is what the oracle says
     (dec,) = backend.decide([st])
@@ -118,7 +118,7 @@ def test_the_model_loads_in_4bit_nf4_and_still_answers(tiny):
     """bitsandbytes' NF4 (double quant, bf16 compute) runs on CPU too (bitsandbytes 0.50)."""
     net, _ = hf.load_model(tiny, load_in_4bit=True)
     assert any("4bit" in type(m).__name__ for m in net.modules())
-    client = HFClient(ClientSettings(model=tiny, load_in_4bit=True, reasoning_tokens=2))
+    client = HFClient(CommanderConfig(model=tiny, load_in_4bit=True, reasoning_tokens=2))
     backend = LLMBackend(SPEC, client, LLMSettings(constrain="feasible"))
     (dec,) = backend.decide(STATES[1:2])
     (rec,) = backend.drain_records()

@@ -17,12 +17,12 @@ from fastapi.responses import JSONResponse
 
 from dagcraft.services.commander.core import SOURCE_FALLBACK, SOURCE_LLM, State
 from dagcraft.services.commander.llm import (
-    ClientSettings,
     LLMBackend,
     LLMSettings,
     OllamaClient,
     OpenAIClient,
 )
+from dagcraft.services.learner.config import CommanderConfig
 from dagcraft.services.sim.options import NONE, SUCCESS
 from dagcraft.world import load_world
 
@@ -121,7 +121,7 @@ def state(bits=WOOD_STONE) -> State:
 
 
 def ollama_backend(port: int, **settings) -> LLMBackend:
-    client = OllamaClient(ClientSettings(host=f"http://127.0.0.1:{port}", seed=7, num_predict=99))
+    client = OllamaClient(CommanderConfig(host=f"http://127.0.0.1:{port}", seed=7, num_predict=99))
     return LLMBackend(SPEC, client, LLMSettings(**{"timeout_s": 2.0, **settings}))
 
 
@@ -199,7 +199,7 @@ def test_breaker_closes_again_when_the_server_recovers(fresh):
 
 def test_openai_compatible_endpoint_sends_the_key_but_never_records_it(fresh, monkeypatch):
     monkeypatch.setenv("DAGCRAFT_TEST_KEY", SECRET)
-    client = OpenAIClient(ClientSettings(base_url=f"http://127.0.0.1:{fresh.port}/v1",
+    client = OpenAIClient(CommanderConfig(base_url=f"http://127.0.0.1:{fresh.port}/v1",
                                          api_key_env="DAGCRAFT_TEST_KEY", model="gemini-2.0-flash"))  # fmt: skip
     fresh.script = ["500", good()]
     backend = LLMBackend(SPEC, client, LLMSettings(timeout_s=2.0))

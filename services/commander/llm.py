@@ -45,6 +45,7 @@ from dagcraft.services.commander.core import (
 )
 from dagcraft.services.commander.oracle import oracle_plan
 from dagcraft.services.commander.replies import ParsedReply, ReplyError, parse_assignment
+from dagcraft.services.learner.config import CommanderConfig
 from dagcraft.world import WorldSpec
 
 log = logging.getLogger("dagcraft.commander.llm")
@@ -435,32 +436,13 @@ def redact(text: str) -> str:
 # ---- clients -----------------------------------------------------------------------------------
 
 
-@dataclass
-class ClientSettings:
-    """What a client needs (from CommanderConfig)."""
-
-    model: str = ""
-    host: str = "http://127.0.0.1:11434"
-    base_url: str = "http://127.0.0.1:8000/v1"
-    api_key_env: str = "OPENAI_API_KEY"
-    temperature: float = 0.0
-    seed: int = 0
-    num_predict: int = 256
-    keep_alive: str = "10m"
-    adapter: str | None = None
-    load_in_4bit: bool = False
-    reasoning_tokens: int = 24
-    torch_threads: int = 1
-    json_mode: str = "schema"  # openai: "schema" | "object" | "none"
-
-
 class OllamaClient:
     """The official ``ollama`` client; the reply format goes as a JSON schema in ``format``.
     The client's own timeout is None (waits forever) unless given: it is always given here."""
 
     name = "ollama"
 
-    def __init__(self, s: ClientSettings):
+    def __init__(self, s: CommanderConfig):
         import ollama
 
         self.ollama = ollama
@@ -506,7 +488,7 @@ class OpenAIClient:
 
     name = "openai"
 
-    def __init__(self, s: ClientSettings):
+    def __init__(self, s: CommanderConfig):
         import httpx
 
         self.httpx = httpx
@@ -552,7 +534,7 @@ class HFClient:
 
     name = "hf"
 
-    def __init__(self, s: ClientSettings):
+    def __init__(self, s: CommanderConfig):
         self.s = s
         self.model = s.model or "smollm2"
         if s.adapter:
@@ -624,7 +606,7 @@ class ScriptedClient:
 CLIENTS = {"ollama": OllamaClient, "openai": OpenAIClient, "hf": HFClient}
 
 
-def make_client(kind: str, s: ClientSettings) -> ChatClient:
+def make_client(kind: str, s: CommanderConfig) -> ChatClient:
     try:
         return CLIENTS[kind](s)
     except KeyError:
@@ -658,15 +640,10 @@ class WeightsAsker:
 # ---- from a config ---------------------------------------------------------------------------
 
 
-def client_from_config(c) -> ChatClient:
-    """The chat client a ``CommanderConfig`` names (backend hf / ollama / openai)."""
-    s = ClientSettings(
-        model=c.model, host=c.host, base_url=c.base_url, api_key_env=c.api_key_env,
-        temperature=c.temperature, seed=c.seed, num_predict=c.num_predict,
-        keep_alive=c.keep_alive, adapter=c.adapter, load_in_4bit=c.load_in_4bit,
-        reasoning_tokens=c.reasoning_tokens, torch_threads=c.torch_threads, json_mode=c.json_mode,
-    )  # fmt: skip
-    return make_client(c.backend, s)
+def client_from_config(c: CommanderConfig) -> ChatClient:
+    """The chat client a ``CommanderConfig`` names (backend hf / ollama / openai); the client
+    reads its settings (model, host, base_url, sampling, adapter, ...) from the config itself."""
+    return make_client(c.backend, c)
 
 
 def settings_from_config(cfg) -> LLMSettings:
