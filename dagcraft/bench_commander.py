@@ -104,7 +104,7 @@ def bench_commander(
             distinct.add(PromptCache.key("", msgs))
     requests = sum(len(b["bits"]) for b in batches)
     latencies: list[float] = []
-    decisions = answered = 0
+    answered = 0
     t0 = time.perf_counter()
     finished = True
     for b in batches:
@@ -114,7 +114,6 @@ def bench_commander(
         for rec in getattr(backend, "drain_records", list)():
             if not rec.cache_hit and (rec.raw_reply or rec.error.startswith("backend")):
                 latencies.append(rec.latency_s)  # a real backend call
-        decisions = cmd.counters["states"]
         if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
             finished = answered == requests
             break
@@ -133,7 +132,7 @@ def bench_commander(
         "requests": requests,
         "requests_answered": answered,
         "finished": finished,
-        "distinct_states_asked": decisions,
+        "distinct_states_asked": cmd.counters["states"],
         "distinct_prompts_in_stream": len(distinct),
         "backend_calls": calls,
         "cache_hits": hits,

@@ -198,7 +198,6 @@ class ConstrainedDecoder:
         self.text_ok = [i for i, s in enumerate(texts) if _free_text_ok(s) and i not in special]
         num = re.compile(r"^ ?-?[0-9.]*$")
         self.number_ok = [i for i, s in enumerate(texts) if s and i not in special and num.match(s) and s.strip()]  # fmt: skip
-        self.texts = texts
         self._tries: dict[tuple[str, ...], TokenTrie] = {}
         self._past = None  # the KV cache of the tokens in self._fed
         self._fed: list[int] = []
