@@ -14,6 +14,7 @@ from dagcraft.yamlpos import ConfigError, Located, build_dataclass, load_file, l
 TINY = "tiny"
 """The base-model name that means the tiny random Qwen2 built by ``finetune/tiny.py``."""
 
+TRAINERS = ("trl", "cached")
 OPTIMIZERS = ("adamw_torch", "adamw_torch_fused", "paged_adamw_8bit", "adamw_8bit", "sgd")
 SCHEDULERS = ("cosine", "linear", "constant", "constant_with_warmup")
 COMPUTE_DTYPES = ("bfloat16", "float16", "float32")
@@ -37,6 +38,12 @@ class FinetuneConfig:
     """Seed of the dataset, when it is built here."""
     output_dir: str | None = None
     """Where the adapter, logs and TensorBoard events go; null: runs/finetune/<name>."""
+
+    trainer: str = "trl"
+    """'trl': TRL's SFTTrainer (Table 6; any device). 'cached': the CPU trainer of
+    finetune/cached.py, which computes the frozen layers below ``layers_to_transform`` once per
+    example and trains only the adapted top layers (same loss and adapter format, ~4x faster
+    a step on CPU; batch 1 per pass, torch AdamW)."""
 
     # -- quantization (Table 6)
     load_in_4bit: bool = False
@@ -96,6 +103,8 @@ class FinetuneConfig:
     """Optimizer (Table 6: paged AdamW 8-bit; on CPU bitsandbytes runs it non-paged)."""
     weight_decay: float = 0.0
     """AdamW weight decay."""
+    max_grad_norm: float = 1.0
+    """Gradient clipping by global norm (transformers' default)."""
     max_length: int = 1024
     """Tokens per example; longer ones are truncated (Table 6: 1,024)."""
     gradient_checkpointing: bool = True
@@ -121,6 +130,8 @@ class FinetuneConfig:
     def validate(self) -> None:
         checks = [
             (bool(self.name), "name", "must not be empty"),
+            (self.trainer in TRAINERS, "trainer", f"must be one of {', '.join(TRAINERS)}"),
+            (self.max_grad_norm > 0, "max_grad_norm", "must be > 0"),
             (self.dataset_n >= 10, "dataset_n", "must be >= 10"),
             (
                 self.bnb_4bit_quant_type in ("nf4", "fp4"),

@@ -224,6 +224,7 @@ def build_trainer(cfg: FinetuneConfig, *, progress: bool = True):
         warmup_steps=cfg.warmup_ratio,  # transformers 5: a float in [0, 1) is a ratio
         optim=_optimizer(cfg, device),
         weight_decay=cfg.weight_decay,
+        max_grad_norm=cfg.max_grad_norm,
         max_length=cfg.max_length,
         completion_only_loss=True,
         gradient_checkpointing=cfg.gradient_checkpointing,
@@ -277,6 +278,10 @@ def build_trainer(cfg: FinetuneConfig, *, progress: bool = True):
 
 def train(cfg: FinetuneConfig, *, progress: bool = True) -> dict:
     """Train, evaluate once at the end, save the adapter; returns the final metrics."""
+    if cfg.trainer == "cached":
+        from dagcraft.finetune.cached import train_cached
+
+        return train_cached(cfg, dataset_dir(cfg), progress=progress)
     t0 = time.perf_counter()
     trainer = build_trainer(cfg, progress=progress)
     n_train = len(trainer.train_dataset)
@@ -291,6 +296,7 @@ def train(cfg: FinetuneConfig, *, progress: bool = True) -> dict:
     out = {
         "name": cfg.name,
         "base_model": cfg.base_model,
+        "trainer": "trl",
         "quantized_4bit": trainer.dagcraft_quantized,
         "device": _device(),
         "train_examples": n_train,

@@ -141,7 +141,10 @@ def test_presets_load_and_table6():
     assert (q.learning_rate, q.lr_scheduler_type, q.warmup_ratio) == (2e-4, "cosine", 0.1)
     assert (q.optim, q.max_length, q.gradient_checkpointing) == ("paged_adamw_8bit", 1024, True)
     assert load_config("tiny").base_model == "tiny"  # by preset name too
-    assert load_config(CONFIGS / "smollm2-cpu.yaml").base_model == "smollm2"
+    cpu = load_config(CONFIGS / "smollm2-cpu.yaml")
+    assert (cpu.base_model, cpu.trainer, cpu.layers_to_transform) == (
+        "smollm2", "cached", list(range(22, 30)))  # fmt: skip
+    assert (cpu.num_train_epochs, cpu.train_limit) == (1, None)  # the whole training set
 
 
 def test_config_errors_name_file_line_and_key():
@@ -153,6 +156,8 @@ def test_config_errors_name_file_line_and_key():
         config_from_text("name: x\nlora_r: 4\noptim: lion\n", "cfg.yaml")
     with pytest.raises(ConfigError, match=r"target_modules\[1\]: expected a string"):
         config_from_text("target_modules: [q_proj, 3]\n", "cfg.yaml")
+    with pytest.raises(ConfigError, match=r"cfg\.yaml:1: trainer: must be one of trl, cached"):
+        config_from_text("trainer: fast\n", "cfg.yaml")
 
 
 # ---- training on the tiny model ------------------------------------------------------------------
@@ -308,3 +313,93 @@ def test_four_bit_unavailable_says_so_and_proceeds(tmp_path, monkeypatch, caplog
         model, _, quantized = tr.load_base(_tiny_cfg(tmp_path, load_in_4bit=True), "cpu")
     assert not quantized and next(model.parameters()).dtype == torch.float32
     assert "cannot: no NF4 kernels here" in caplog.text and "WITHOUT quantization" in caplog.text
+
+
+# ---- the CPU trainer with the frozen layers cached (finetune/cached.py) -------------------------
+
+
+def test_cached_loss_equals_a_full_forward_pass(spec, tmp_path):
+    """The cached path (frozen layers once, adapted layers every step, LM head at the reply only)
+    must give the loss of the whole PEFT model, with a non-zero adapter, and the same gradient."""
+    from peft import LoraConfig, get_peft_model
+
+    from dagcraft.finetune import cached
+    from dagcraft.finetune.train import load_base
+
+    cfg = _tiny_cfg(tmp_path, trainer="cached", layers_to_transform=[1])
+    model, tok, _ = load_base(cfg, "cpu")
+    pm = get_peft_model(model, LoraConfig(r=4, lora_alpha=8, lora_dropout=0.0,
+                                          target_modules=list(cfg.target_modules),
+                                          layers_to_transform=[1], task_type="CAUSAL_LM"))  # fmt: skip
+    torch.manual_seed(0)
+    for name, p in pm.named_parameters():
+        if "lora_B" in name:
+            torch.nn.init.normal_(p, std=0.5)  # B starts at 0: make the adapter matter
+    pm.eval()
+    data = tmp_path / "data"
+    ds.make_dataset(None, data, ds.DatasetConfig(n=20))
+    msgs = ds.read_jsonl(data / "val.jsonl")[0]["messages"]
+    ids, start = cached.encode(tok, msgs, cfg.max_length)
+    top = cached.TopLayers(pm, cached.cache_layer(cfg, 2))
+    assert top.k == 1
+    t = torch.tensor(ids)
+    ex = cached.Example(t, start, top.bottom(t))
+    ce, _, n = cached._scores(top, ex, lambda: torch.autocast("cpu", enabled=False))
+    labels = torch.tensor([[-100] * start + ids[start:]])
+    ref = pm(input_ids=t[None], labels=labels).loss
+    assert n == len(ids) - start
+    assert float(ce.detach()) / n == pytest.approx(float(ref), rel=1e-5)
+    lora = [p for name, p in pm.named_parameters() if "lora_A" in name]
+    (ce / n).backward()
+    mine = [p.grad.clone() for p in lora]
+    pm.zero_grad()
+    ref.backward()
+    for a, b in zip(mine, (p.grad for p in lora), strict=True):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_cached_trainer_learns_and_saves_an_adapter_the_backend_loads(spec, tmp_path):
+    from dagcraft.finetune.evaluate import reply_segments
+    from dagcraft.finetune.train import tiny_model_dir, train
+    from dagcraft.services.commander import hf
+
+    cfg = _tiny_cfg(tmp_path, trainer="cached", layers_to_transform=[1], train_limit=2,
+                    max_steps=12, gradient_accumulation_steps=2, learning_rate=5e-2,
+                    lora_dropout=0.0, warmup_ratio=0.0, lr_scheduler_type="constant")  # fmt: skip
+    metrics = train(cfg, progress=False)
+    assert metrics["trainer"] == "cached" and metrics["steps"] == 12
+    assert metrics["cached_layer"] == 1 and metrics["distinct_train_examples"] <= 2
+    rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in rows if "loss" in r]
+    assert len(losses) == 12  # logging_steps 1
+    # the random tiny model's small LM head caps what it can learn (its loss starts at
+    # ln(vocab)); it must still move clearly down on the two examples it sees
+    assert losses[-1] < losses[0] - 0.2
+    assert "eval_loss" in rows[-1] and "eval_mean_token_accuracy" in rows[-1]
+    adapter = tmp_path / "adapter"
+    assert json.loads((adapter / "finetune.json").read_text())["trainer"] == "cached"
+    model, tok = hf.load_model(str(tiny_model_dir()), adapter=str(adapter))
+    names = [n for n, _ in model.named_parameters() if "lora_A" in n]
+    assert names and all(".layers.1." in n for n in names)  # only the adapted layer
+    # the adapter, run in the whole model (not the cached path), lowers the loss it trained on
+    from dagcraft.finetune.cached import encode
+
+    rec = ds.read_jsonl(tmp_path / "data" / "train.jsonl")[0]
+    ids, start = encode(tok, rec["messages"], cfg.max_length)
+    labels = torch.tensor([[-100] * start + ids[start:]])
+    with torch.no_grad():
+        tuned = float(model(input_ids=torch.tensor([ids]), labels=labels).loss)
+        with model.disable_adapter():
+            base = float(model(input_ids=torch.tensor([ids]), labels=labels).loss)
+    assert tuned < base - 0.2
+    state = prompts.PromptState(spec.bits(["wood"]), (0, 1), (ds.SUCCESS, ds.NONE))
+    msgs = prompts.messages(spec, state, reflection=False, stale_steps=150)
+    text = hf.ConstrainedDecoder(model, tok).render(msgs, reply_segments(spec, reflection=False))
+    assert json.loads(text)["agent_0_option"] in {o.name for o in spec.options}
+
+
+def test_cached_trainer_rejects_layers_outside_the_model(tmp_path):
+    from dagcraft.finetune.train import train
+
+    with pytest.raises(ValueError, match="outside the model"):
+        train(_tiny_cfg(tmp_path, trainer="cached", layers_to_transform=[5]), progress=False)
