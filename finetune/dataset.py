@@ -28,8 +28,10 @@ Pipeline, each step deterministic for a seed:
    commander uses at run time, so the training text is exactly the inference text.
 8. **Split** 90/10 at random, then the train part duplicated (x2): 2,160 / 120 for 1,200.
 
-Replies carry a short, state-derived ``dag_check`` ("Feasible: ...") rather than free prose: it
-is honest reasoning the model can learn exactly, and it is cheap to generate.
+Replies carry a state-derived ``dag_check`` rather than free prose: the inventory restated item
+by item, then the feasible options ("wood: 1, stone: 0, ... Feasible: COLLECT_STONE."). It is
+honest reasoning the model can learn exactly; the restatement turns "read nine values scattered
+in a long prompt" into copying them (easy for a small model) and reading them nearby.
 """
 
 from __future__ import annotations
@@ -67,6 +69,11 @@ class DatasetConfig:
     """How many times the training part is repeated (the thesis's 2x)."""
     stale_steps: int = 150
     """T_stale quoted by the reflection prompt (the commander's configured value)."""
+    restate_inventory: bool = True
+    """Start the reply's ``dag_check`` by restating the inventory item by item ("wood: 1, stone:
+    0, ..."), then the feasible options. A small model copies the prompt's values easily and
+    then reads them at fixed offsets; with the feasible list alone (false) SmolLM2-135M learned
+    the format but not the decisions (docs/finetune.md)."""
 
     def validate(self) -> None:
         checks = [
@@ -154,11 +161,15 @@ def phases(spec: WorldSpec) -> dict[int, list[int]]:
 # ---- reply texts ---------------------------------------------------------------------------------
 
 
-def dag_check_text(spec: WorldSpec, bits: int) -> str:
-    """The reply's reasoning: the options the DAG allows now, in topological order."""
+def dag_check_text(spec: WorldSpec, bits: int, *, restate_inventory: bool = True) -> str:
+    """The reply's reasoning: the options the DAG allows now, in topological order; first the
+    inventory restated (``restate_inventory``), e.g. "wood: 1, stone: 0, ... Feasible: ..."."""
     feasible = sorted(spec.available(bits), key=lambda s: spec.topo_order.index(s.name))
     names = ", ".join(s.option for s in feasible) or "none (all done)"
-    return f"Feasible: {names}."
+    if not restate_inventory:
+        return f"Feasible: {names}."
+    held = ", ".join(f"{k}: {v}" for k, v in spec.inventory_dict(bits).items())
+    return f"{held}. Feasible: {names}."
 
 
 def diagnosis_text(spec: WorldSpec, option: int, bits: int) -> str:
@@ -254,7 +265,7 @@ def draw_example(
         spec, state, reflection=reflection_prompt, stale_steps=cfg.stale_steps, prior=prior_str
     )
     reply = prompts.reply_text(
-        spec, label, dag_check=dag_check_text(spec, bits), reflection=diagnosis
+        spec, label, dag_check=dag_check_text(spec, bits, restate_inventory=cfg.restate_inventory), reflection=diagnosis
     )
     msgs.append({"role": "assistant", "content": reply})
     return Example(

@@ -116,6 +116,24 @@ def test_labels_are_the_oracles(spec, default_data):
         expect = prompts.messages(spec, state, reflection=m["reflection_prompt"],
                                   stale_steps=150, prior=prior)  # fmt: skip
         assert expect == [system, user]
+        # the reasoning restates the prompt's inventory, then lists the DAG's feasible options
+        check = json.loads(assistant["content"])["dag_check"]
+        held, feasible = check.split(". Feasible: ")
+        inv = json.loads(prompts.inventory_text(spec, m["bits"]))
+        assert held == ", ".join(f"{k}: {v}" for k, v in inv.items())
+        names = {s.option for s in spec.available(m["bits"])}
+        if names:
+            assert set(feasible.rstrip(".").split(", ")) == names
+        else:
+            assert feasible == "none (all done)."
+
+
+def test_reasoning_without_the_inventory_restated(spec):
+    rng = __import__("random").Random(0)
+    cfg = ds.DatasetConfig(restate_inventory=False, soa_p=0.0)
+    ex = ds.draw_example(spec, spec.bits(["wood", "stone"]), 1, rng, cfg)
+    check = json.loads(ex.messages[-1]["content"])["dag_check"]
+    assert check == "Feasible: CRAFT_PICKAXE, BUILD_BRIDGE."
 
 
 # ---- config -------------------------------------------------------------------------------------
