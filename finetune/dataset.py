@@ -265,7 +265,10 @@ def draw_example(
         spec, state, reflection=reflection_prompt, stale_steps=cfg.stale_steps, prior=prior_str
     )
     reply = prompts.reply_text(
-        spec, label, dag_check=dag_check_text(spec, bits, restate_inventory=cfg.restate_inventory), reflection=diagnosis
+        spec,
+        label,
+        dag_check=dag_check_text(spec, bits, restate_inventory=cfg.restate_inventory),
+        reflection=diagnosis,
     )
     msgs.append({"role": "assistant", "content": reply})
     return Example(
