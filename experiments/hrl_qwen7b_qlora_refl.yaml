@@ -12,7 +12,7 @@ overrides:
   commander:
     backend: hf
     model: Qwen/Qwen2.5-7B-Instruct
-    adapter: runs/finetune/qwen2.5-7b-qlora
+    adapter: runs/finetune/qwen2.5-7b-qlora/adapter
 seeds: [0, 1, 2]
 run: in-process
 budget: 10000000
