@@ -14,3 +14,4 @@ optim: adamw_torch
 gradient_checkpointing: false
 logging_steps: 1
 torch_threads: 1
+max_length: 2048             # the tiny word-level tokenizer makes ~850-1,030-token examples
