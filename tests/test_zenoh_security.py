@@ -137,8 +137,11 @@ def test_a_forbidden_publish_is_dropped(pki: Path, router: str) -> None:
             sim.publish(rollout, pb.RolloutBatch(worker=0))
         assert wait_for(lambda: seen.count(rollout) >= 5, 10.0)
         assert all(m.version != 666 for m in sims)
-        n_policy = seen.count(policy)  # only the learner's
-        assert n_policy == len([m for m in sims if m.version == 1])
+        # the monitor saw only the learner's policies: its count settles at what the other sim
+        # got (both hear the learner's last put at slightly different moments, so wait)
+        assert wait_for(
+            lambda: seen.count(policy) == len([m for m in sims if m.version == 1]), 5.0
+        ), (seen.count(policy), len(sims))
         # and the commander cannot publish rollouts either
         with _client(pki, router, "commander") as commander:
             for _ in range(3):
