@@ -218,6 +218,19 @@ def _pump(name: str, proc: subprocess.Popen) -> None:
         sys.stdout.flush()
 
 
+def terminate(proc: subprocess.Popen, grace_s: float) -> None:
+    """SIGTERM ``proc`` if it still runs (a launcher stops its services first), then SIGKILL it
+    if it has not exited within ``grace_s``."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def _stop_all(procs: dict[str, subprocess.Popen], grace_s: float = 10.0) -> None:
     """SIGTERM every service, the monitor last (so it records everyone's goodbyes), then SIGKILL
     whatever has not stopped within ``grace_s``."""

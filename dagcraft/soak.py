@@ -23,7 +23,6 @@ import json
 import os
 import platform
 import re
-import signal
 import subprocess
 import sys
 import tempfile
@@ -33,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from dagcraft import topics
+from dagcraft.launch import terminate
 from dagcraft.proto import pb
 from dagcraft.service import rss_kib
 from dagcraft.services.monitor.recorder import decode, read_messages
@@ -69,13 +69,7 @@ def run_stack(minutes: float, config: str, run_dir: Path, sample_s: float = 5.0,
             time.sleep(sample_s)
         crashed = proc.poll()
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(90)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(10)
+        terminate(proc, 90)
     return {"text": "".join(lines), "rss": dict(rss), "crashed": crashed, "pids": pids}
 
 

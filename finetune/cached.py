@@ -13,9 +13,9 @@ of the PEFT model with a non-zero adapter.
 
 Why: on the 2-core CPU machine one TRL step of SmolLM2-135M on a ~650-token example takes
 ~2.9 s (a full 30-layer forward, the backward through the top layers, and the 49k-word LM head
-at every position); a step here takes ~0.65 s after a ~1 s cache pass per distinct example
-(docs/benchmarks.md). Many epochs over a few hundred examples are what a small model needs to
-learn the oracle's decisions, and only this makes them fit in an hour.
+at every position); a pass here takes ~0.9 s with the top 8 layers adapted (bf16 autocast),
+after a ~0.6 s cache pass per distinct example (docs/benchmarks.md): about 3x more examples
+seen in the same hour.
 
 What it does not do: it is single-device and batch 1 per forward pass (padding would waste
 what it saves on CPU), it needs a decoder with the usual ``model.model.{embed_tokens, layers,
@@ -181,12 +181,12 @@ def train_cached(cfg: FinetuneConfig, data_dir: Path, *, progress: bool = True) 
     """Train with the frozen-layer cache; save the adapter; return the final metrics (the
     same keys as ``train.train``, plus the cache's size and time)."""
     import torch
-    from peft import LoraConfig, get_peft_model
+    from peft import get_peft_model
     from torch.utils.tensorboard import SummaryWriter
     from tqdm.auto import tqdm
     from transformers import get_scheduler
 
-    from dagcraft.finetune.train import ADAPTER_META, load_base
+    from dagcraft.finetune.train import ADAPTER_META, load_base, lora_config
 
     t0 = time.perf_counter()
     if cfg.torch_threads:
@@ -196,12 +196,7 @@ def train_cached(cfg: FinetuneConfig, data_dir: Path, *, progress: bool = True) 
     model, tok, quantized = load_base(cfg, "cpu")
     k = cache_layer(cfg, model.config.num_hidden_layers)
     torch.manual_seed(cfg.seed)
-    lora = LoraConfig(
-        r=cfg.lora_r, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout,
-        target_modules=list(cfg.target_modules), layers_to_transform=cfg.layers_to_transform,
-        task_type="CAUSAL_LM", bias="none",
-    )  # fmt: skip
-    pm = get_peft_model(model, lora)
+    pm = get_peft_model(model, lora_config(cfg))
     top = TopLayers(pm, k)
     autocast, dtype = _autocast(cfg)
 
@@ -214,9 +209,9 @@ def train_cached(cfg: FinetuneConfig, data_dir: Path, *, progress: bool = True) 
     )
     val_ex = build_cache(top, tok, val_rows, cfg, autocast, dtype, progress=progress, what="eval")
     cache_s = time.perf_counter() - tc
-    distinct = len({id(e) for e in train_ex})
-    mib = sum(e.hidden.numel() * e.hidden.element_size() for e in {id(e): e for e in train_ex}
-              .values()) / 2**20  # fmt: skip
+    unique = list({id(e): e for e in train_ex}.values())  # duplicates share one Example
+    distinct = len(unique)
+    mib = sum(e.hidden.numel() * e.hidden.element_size() for e in unique) / 2**20
     log.info("cached layer %d input of %d training examples (%d distinct, %.0f MiB) and %d eval "
              "in %.0f s", top.k, len(train_ex), distinct, mib, len(val_ex), cache_s)  # fmt: skip
 

@@ -184,10 +184,21 @@ def _optimizer(cfg: FinetuneConfig, device: str) -> str:
     return cfg.optim
 
 
+def lora_config(cfg: FinetuneConfig):
+    """The PEFT LoraConfig of a fine-tuning config (both trainers)."""
+    from peft import LoraConfig
+
+    return LoraConfig(
+        r=cfg.lora_r, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout,
+        target_modules=list(cfg.target_modules), layers_to_transform=cfg.layers_to_transform,
+        task_type="CAUSAL_LM", bias="none",
+    )  # fmt: skip
+
+
 def build_trainer(cfg: FinetuneConfig, *, progress: bool = True):
     """The TRL SFTTrainer with the LoRA model, data and callbacks (not yet trained)."""
     import torch
-    from peft import LoraConfig, prepare_model_for_kbit_training
+    from peft import prepare_model_for_kbit_training
     from transformers import TrainerCallback
     from transformers.integrations import TensorBoardCallback
     from trl import SFTConfig, SFTTrainer
@@ -207,11 +218,7 @@ def build_trainer(cfg: FinetuneConfig, *, progress: bool = True):
     train, val = load_splits(cfg)
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    lora = LoraConfig(
-        r=cfg.lora_r, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout,
-        target_modules=list(cfg.target_modules), layers_to_transform=cfg.layers_to_transform,
-        task_type="CAUSAL_LM", bias="none",
-    )  # fmt: skip
+    lora = lora_config(cfg)
     args = SFTConfig(
         output_dir=str(out / "trainer"),
         num_train_epochs=cfg.num_train_epochs,

@@ -27,6 +27,7 @@ import threading
 from pathlib import Path
 
 import pytest
+from procs import reap
 
 from dagcraft import topics
 from dagcraft.bus import Bus, wait_for
@@ -46,21 +47,6 @@ hrl: {{stale_steps: 20, cooldown: 5}}
 """
 _UP_PID = re.compile(r"dagcraft\.launch: (\S+) is up \(pid (\d+)\)")
 _ROUTER = re.compile(r"embedded Zenoh router on (tcp/127\.0\.0\.1:\d+)")
-
-
-def _services_of(run_dir: Path) -> list[int]:
-    """Pids of this test's service processes (their command line names its run directory)."""
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            argv = (entry / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if any(a.startswith(b"dagcraft.services.") for a in argv) and str(run_dir).encode() in argv:
-            pids.append(int(entry.name))
-    return pids
 
 
 class Heartbeats:
@@ -129,15 +115,7 @@ def test_each_service_killed_in_turn_comes_back(tmp_path: Path) -> None:
                     assert after == sorted(after) and after[0] == resumed + 1, (resumed, after)
             assert proc.poll() is None  # the run is still going
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        for pid in _services_of(run_dir):
-            os.kill(pid, signal.SIGKILL)
+        reap(proc, run_dir, grace_s=30)
     assert "Traceback" not in text() or "Already borrowed" in text(), text()[-3000:]
     assert pids["learner"] != hbs.latest["learner"].pid
 

@@ -280,22 +280,12 @@ def test_eval_reports_both_models(tiny_run, spec):
     assert "exact match greedy: all (n=3)" in table(report)
     # outcomes: the parser's verdict, with the DAG check told apart from bad JSON
     meta = {"bits": 0, "label": [0, 1]}
-    assert (
-        outcome(spec, '{"agent_0_option": "COLLECT_WOOD", "agent_1_option": "COLLECT_STONE"}', meta)
-        == "match"
-    )
-    assert (
-        outcome(spec, '{"agent_0_option": "IDLE", "agent_1_option": "COLLECT_STONE"}', meta)
-        == "wrong"
-    )
-    assert (
-        outcome(spec, '{"agent_0_option": "MINE_IRON", "agent_1_option": "IDLE"}', meta)
-        == "infeasible"
-    )
-    assert (
-        outcome(spec, '{"agent_0_option": "DANCE", "agent_1_option": "IDLE"}', meta)
-        == "unparseable"
-    )
+    for a0, a1, verdict in [("COLLECT_WOOD", "COLLECT_STONE", "match"),
+                            ("IDLE", "COLLECT_STONE", "wrong"),
+                            ("MINE_IRON", "IDLE", "infeasible"),
+                            ("DANCE", "IDLE", "unparseable")]:  # fmt: skip
+        reply = json.dumps({"agent_0_option": a0, "agent_1_option": a1})
+        assert outcome(spec, reply, meta) == verdict, (a0, a1)
     assert json.loads((out / "eval.json").read_text())["n"] == 3
 
 

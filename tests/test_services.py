@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+from procs import reap
 
 from dagcraft import codec, launch, topics
 from dagcraft.bus import Bus, Router, wait_for
@@ -400,37 +401,6 @@ def _up_cmd(config: Path, run_dir: Path, total: int, workers: int, run_id: str) 
             "--sim-workers", str(workers), "--run-id", run_id]  # fmt: skip
 
 
-def _services_of(run_dir: Path) -> list[int]:
-    """Pids of the dagcraft service processes of this test's run: their command line names the
-    test's own (unique) run directory, so nobody else's process is ever touched."""
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            argv = (entry / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if any(a.startswith(b"dagcraft.services.") for a in argv) and str(run_dir).encode() in argv:
-            pids.append(int(entry.name))
-    return pids
-
-
-def _reap(proc: subprocess.Popen, run_dir: Path) -> None:
-    """Stop a launcher that is still running (SIGTERM: it stops its services first). Only when
-    it had to be killed may its services outlive it (they run in sessions of their own): those
-    are killed by pid."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    for pid in _services_of(run_dir):
-        os.kill(pid, signal.SIGKILL)
-
-
 @pytest.mark.parametrize("workers", [1, 2])
 def test_dagcraft_up_runs_every_service_as_a_process(
     small_config: Path, spec, tmp_path: Path, workers: int
@@ -443,10 +413,10 @@ def test_dagcraft_up_runs_every_service_as_a_process(
     try:
         out, _ = proc.communicate(timeout=90)
     except subprocess.TimeoutExpired:
-        _reap(proc, run_dir)
+        reap(proc, run_dir)
         out, _ = proc.communicate()  # what it printed, for the failure message
     finally:
-        _reap(proc, run_dir)
+        reap(proc, run_dir)
     if proc.returncode != 0 and _KNOWN_CLOSE_RACE in out:
         pytest.xfail("known bug: a service failed in Bus.close (RuntimeError: Already borrowed)")
     assert proc.returncode == 0, out[-3000:]
@@ -517,7 +487,7 @@ def test_killed_monitor_leaves_a_recoverable_file(
         rc = proc.wait(30)  # the launcher sees the monitor die and stops the run
         reader.join(10)
     finally:
-        _reap(proc, run_dir)
+        reap(proc, run_dir)
     assert rc == 1, text()[-3000:]
     assert re.search(r"monitor exited unexpectedly \(exit code -9\)", text())
 
