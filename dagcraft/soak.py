@@ -38,7 +38,7 @@ from dagcraft.service import rss_kib
 from dagcraft.services.monitor.recorder import decode, read_messages
 
 _UP_PID = re.compile(r"dagcraft\.launch: (\S+) is up \(pid (\d+)\)")
-RELIABLE = [t for t in topics.TOPICS if t.reliable and t.name != "control"]
+RELIABLE = [t for t in topics.TOPICS if t.reliable and t.name not in ("control", "heartbeat")]
 
 
 def run_stack(minutes: float, config: str, run_dir: Path, sample_s: float = 5.0,

@@ -65,8 +65,11 @@ QUERY_LOG = Topic("query_log", ROOT + "/{run}/commander/query_log", "dagcraft.v1
 WEIGHTS = Topic("weights", ROOT + "/{run}/commander/weights", "dagcraft.v1.WeightVector")
 POLICY = Topic("policy", ROOT + "/{run}/learner/policy", "dagcraft.v1.PolicyWeights")
 STATS = Topic("stats", ROOT + "/{run}/learner/stats", "dagcraft.v1.TrainingStats")
+# Heartbeats are reliable and express: they are small and once a second, and the monitor, the
+# launcher and the soak read their counters and the goodbye (STOPPING) one; best effort dropped
+# one now and then on a loaded 2-core machine.
 HEARTBEAT = Topic(
-    "heartbeat", ROOT + "/{run}/{service}/heartbeat", "dagcraft.v1.Heartbeat", reliable=False
+    "heartbeat", ROOT + "/{run}/{service}/heartbeat", "dagcraft.v1.Heartbeat", express=True
 )
 CONTROL = Topic("control", ROOT + "/{run}/control", "dagcraft.v1.Control", express=True)
 

@@ -133,7 +133,7 @@ def build_trainer(cfg: TrainConfig, spec: WorldSpec | None = None) -> Trainer:
         board = MixingBoard(spec, cfg.mixing, ask=asker,
                             scripted=cfg.commander.backend == "scripted")  # fmt: skip
         try:
-            board.schedule_shift(cfg.shift.at_update, cfg.shift.aliases)
+            board.schedule_shift(cfg.shift.at_update, cfg.shift.aliases, query=cfg.shift.query)
         except ValueError as exc:  # a typo fails now, not 500 updates into the run
             raise ConfigError(f"config: shift: {exc}") from None
         worker.set_weights(np.asarray(board.weights))

@@ -6,6 +6,8 @@ description: Mixing Board, Workbench -> Furnace at update 500, qwen2.5:7b comman
 thesis: Figures 30, 31 (Furnace run)
 base: configs/mixing_shift_furnace.yaml
 overrides:
+  shift:
+    query: true  # ask the LLM once at the rename (a converged run keeps the trigger shut)
   commander:
     backend: ollama
     model: qwen2.5:7b

@@ -6,6 +6,8 @@ description: Mixing Board, Workbench -> Zylorg at update 500, qwen2.5:7b command
 thesis: Figures 30, 31 (Zylorg run)
 base: configs/mixing_shift_zylorg.yaml
 overrides:
+  shift:
+    query: true  # ask the LLM once at the rename (a converged run keeps the trigger shut)
   commander:
     backend: ollama
     model: qwen2.5:7b

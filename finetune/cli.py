@@ -24,6 +24,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--out", type=Path, default=Path("data"), help="output folder")
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--n", type=int, default=1200, help="examples before split/duplication")
+    q.add_argument("--dag-check", choices=["checklist", "inventory", "feasible"],
+                   default="checklist", help="the replies' reasoning style (docs/finetune.md)")  # fmt: skip
 
     q = fsub.add_parser("train", help="LoRA/QLoRA SFT with TRL from a preset YAML")
     q.add_argument("--config", required=True,
@@ -62,7 +64,9 @@ def run(args: argparse.Namespace) -> int:
     if args.finetune == "dataset":
         from dagcraft.finetune.dataset import DatasetConfig, make_dataset
 
-        report = make_dataset(args.world, args.out, DatasetConfig(n=args.n, seed=args.seed))
+        report = make_dataset(
+            args.world, args.out, DatasetConfig(n=args.n, seed=args.seed, dag_check=args.dag_check)
+        )
         print(json.dumps(report, indent=2))
         log.info("wrote %s/train.jsonl (%d), val.jsonl (%d), stats.json", args.out,
                  report["train"]["examples"], report["val"]["examples"])  # fmt: skip

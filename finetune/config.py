@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
+from dagcraft.finetune.dataset import DAG_CHECKS
 from dagcraft.yamlpos import ConfigError, Located, build_dataclass, load_file, load_text
 
 TINY = "tiny"
@@ -36,6 +37,8 @@ class FinetuneConfig:
     """Examples before the split (thesis 6.9.1), when the dataset is built here."""
     dataset_seed: int = 0
     """Seed of the dataset, when it is built here."""
+    dataset_dag_check: str = "checklist"
+    """The replies' reasoning style (``DatasetConfig.dag_check``), when the dataset is built here."""
     output_dir: str | None = None
     """Where the adapter, logs and TensorBoard events go; null: runs/finetune/<name>."""
 
@@ -133,6 +136,11 @@ class FinetuneConfig:
             (self.trainer in TRAINERS, "trainer", f"must be one of {', '.join(TRAINERS)}"),
             (self.max_grad_norm > 0, "max_grad_norm", "must be > 0"),
             (self.dataset_n >= 10, "dataset_n", "must be >= 10"),
+            (
+                self.dataset_dag_check in DAG_CHECKS,
+                "dataset_dag_check",
+                f"must be one of {', '.join(DAG_CHECKS)}",
+            ),
             (
                 self.bnb_4bit_quant_type in ("nf4", "fp4"),
                 "bnb_4bit_quant_type",

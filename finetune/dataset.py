@@ -49,6 +49,7 @@ from dagcraft.services.sim.options import NONE, STALE, SUCCESS
 from dagcraft.world import WorldSpec, load_world
 
 TRIGGER_NAMES = {NONE: "working", SUCCESS: "finished", STALE: "stale"}
+DAG_CHECKS = ("checklist", "inventory", "feasible")
 
 
 @dataclass
@@ -69,11 +70,14 @@ class DatasetConfig:
     """How many times the training part is repeated (the thesis's 2x)."""
     stale_steps: int = 150
     """T_stale quoted by the reflection prompt (the commander's configured value)."""
-    restate_inventory: bool = True
-    """Start the reply's ``dag_check`` by restating the inventory item by item ("wood: 1, stone:
-    0, ..."), then the feasible options. A small model copies the prompt's values easily and
-    then reads them at fixed offsets; with the feasible list alone (false) SmolLM2-135M learned
-    the format but not the decisions (docs/finetune.md)."""
+    dag_check: str = "checklist"
+    """What the reply's ``dag_check`` reasons before naming the feasible options:
+    ``checklist`` (default) walks the subtasks in DAG order, each item's value and, for an item
+    not had, the values of what it needs ("iron 0 needs pickaxe 1 ready; sword 0 needs iron 0
+    blocked; ..."), so every step is one lookup; ``inventory`` restates the nine values, then
+    the feasible list; ``feasible`` names the feasible options only (the thesis's one
+    sentence). With ``feasible`` SmolLM2-135M learned the format, not the decisions; with
+    ``inventory`` it copied the values but mapped them to options badly (docs/finetune.md)."""
 
     def validate(self) -> None:
         checks = [
@@ -82,6 +86,7 @@ class DatasetConfig:
             (0.0 <= self.reflection_p <= 1.0, "reflection_p", "must be in [0, 1]"),
             (0.0 < self.val_fraction < 1.0, "val_fraction", "must be in (0, 1)"),
             (self.train_copies >= 1, "train_copies", "must be >= 1"),
+            (self.dag_check in DAG_CHECKS, "dag_check", f"must be one of {', '.join(DAG_CHECKS)}"),
         ]
         for ok, key, msg in checks:
             if not ok:
@@ -161,15 +166,30 @@ def phases(spec: WorldSpec) -> dict[int, list[int]]:
 # ---- reply texts ---------------------------------------------------------------------------------
 
 
-def dag_check_text(spec: WorldSpec, bits: int, *, restate_inventory: bool = True) -> str:
-    """The reply's reasoning: the options the DAG allows now, in topological order; first the
-    inventory restated (``restate_inventory``), e.g. "wood: 1, stone: 0, ... Feasible: ..."."""
-    feasible = sorted(spec.available(bits), key=lambda s: spec.topo_order.index(s.name))
+def dag_check_text(spec: WorldSpec, bits: int, style: str = "checklist") -> str:
+    """The reply's reasoning for the inventory ``bits`` (``DatasetConfig.dag_check``), ending
+    with the options the DAG allows now, in topological order."""
+    order = [spec.subtask_by_name[n] for n in spec.topo_order]
+    feasible = [s for s in order if s in spec.available(bits)]
     names = ", ".join(s.option for s in feasible) or "none (all done)"
-    if not restate_inventory:
+    if style == "feasible":
         return f"Feasible: {names}."
-    held = ", ".join(f"{k}: {v}" for k, v in spec.inventory_dict(bits).items())
-    return f"{held}. Feasible: {names}."
+    if style == "inventory":
+        held = ", ".join(f"{k}: {v}" for k, v in spec.inventory_dict(bits).items())
+        return f"{held}. Feasible: {names}."
+    if style != "checklist":
+        raise ValueError(f"dag_check: unknown style {style!r} (allowed: {', '.join(DAG_CHECKS)})")
+    inv = spec.inventory_dict(bits)
+    steps = []
+    for s in order:
+        if inv[s.produces]:
+            steps.append(f"{s.produces} 1 done")
+            continue
+        needs = "".join(f" {n} {inv[n]}" for n in s.requires)
+        ready = all(inv[n] for n in s.requires)
+        steps.append(f"{s.produces} 0{' needs' + needs if needs else ''} "
+                     f"{'ready' if ready else 'blocked'}")  # fmt: skip
+    return f"{'; '.join(steps)}. Feasible: {names}."
 
 
 def diagnosis_text(spec: WorldSpec, option: int, bits: int) -> str:
@@ -267,7 +287,7 @@ def draw_example(
     reply = prompts.reply_text(
         spec,
         label,
-        dag_check=dag_check_text(spec, bits, restate_inventory=cfg.restate_inventory),
+        dag_check=dag_check_text(spec, bits, cfg.dag_check),
         reflection=diagnosis,
     )
     msgs.append({"role": "assistant", "content": reply})

@@ -143,8 +143,13 @@ def dataset_dir(cfg: FinetuneConfig) -> Path:
                 )
         return d
     d = cfg.out_dir / "data"
-    if not (d / "train.jsonl").exists():
-        make_dataset(cfg.world, d, DatasetConfig(n=cfg.dataset_n, seed=cfg.dataset_seed))
+    want = DatasetConfig(n=cfg.dataset_n, seed=cfg.dataset_seed, dag_check=cfg.dataset_dag_check)
+    stats = d / "stats.json"
+    have = json.loads(stats.read_text(encoding="utf-8")).get("config") if stats.exists() else None
+    if not (d / "train.jsonl").exists() or have != asdict(want):
+        if have is not None:
+            log.info("rebuilding %s: its dataset settings differ from the config's", d)
+        make_dataset(cfg.world, d, want)
     return d
 
 

@@ -116,24 +116,64 @@ def test_labels_are_the_oracles(spec, default_data):
         expect = prompts.messages(spec, state, reflection=m["reflection_prompt"],
                                   stale_steps=150, prior=prior)  # fmt: skip
         assert expect == [system, user]
-        # the reasoning restates the prompt's inventory, then lists the DAG's feasible options
+        # the reasoning walks the DAG (each item's value, an unheld item's needs and whether
+        # they are had), then lists the DAG's feasible options
         check = json.loads(assistant["content"])["dag_check"]
-        held, feasible = check.split(". Feasible: ")
+        steps, feasible = check.split(". Feasible: ")
         inv = json.loads(prompts.inventory_text(spec, m["bits"]))
-        assert held == ", ".join(f"{k}: {v}" for k, v in inv.items())
-        names = {s.option for s in spec.available(m["bits"])}
+        for step, name in zip(steps.split("; "), spec.topo_order, strict=True):
+            sub = spec.subtask_by_name[name]
+            words = step.split()
+            assert words[:2] == [sub.produces, str(inv[sub.produces])]
+            if inv[sub.produces]:
+                assert words[2:] == ["done"]
+            else:
+                ready = all(inv[n] for n in sub.requires)
+                needs = [w for n in sub.requires for w in (n, str(inv[n]))]
+                assert words[2:] == (["needs"] if needs else []) + needs + [
+                    "ready" if ready else "blocked"
+                ]
+        names = [s.option for s in spec.available(m["bits"])]
         if names:
-            assert set(feasible.rstrip(".").split(", ")) == names
+            assert set(feasible.rstrip(".").split(", ")) == set(names)
+            ready = [spec.subtask_by_name[n].option for n, st in
+                     zip(spec.topo_order, steps.split("; "), strict=True) if st.endswith("ready")]  # fmt: skip
+            assert feasible.rstrip(".").split(", ") == ready
         else:
             assert feasible == "none (all done)."
 
 
-def test_reasoning_without_the_inventory_restated(spec):
+@pytest.mark.parametrize(
+    ("style", "check"),
+    [
+        ("feasible", "Feasible: CRAFT_PICKAXE, BUILD_BRIDGE."),
+        (
+            "inventory",
+            "wood: 1, stone: 1, pickaxe: 0, iron: 0, sword: 0, armor: 0, bridge: 0, "
+            "enemy: 0, gold: 0. Feasible: CRAFT_PICKAXE, BUILD_BRIDGE.",
+        ),
+        (
+            "checklist",
+            "wood 1 done; stone 1 done; pickaxe 0 needs wood 1 stone 1 ready; iron 0 "
+            "needs pickaxe 0 blocked; sword 0 needs iron 0 blocked; armor 0 needs iron "
+            "0 blocked; bridge 0 needs wood 1 ready; enemy 0 needs bridge 0 sword 0 "
+            "armor 0 blocked; gold 0 needs enemy 0 blocked. Feasible: CRAFT_PICKAXE, "
+            "BUILD_BRIDGE.",
+        ),
+    ],
+)
+def test_reasoning_styles(spec, style, check):
     rng = __import__("random").Random(0)
-    cfg = ds.DatasetConfig(restate_inventory=False, soa_p=0.0)
+    cfg = ds.DatasetConfig(dag_check=style, soa_p=0.0)
     ex = ds.draw_example(spec, spec.bits(["wood", "stone"]), 1, rng, cfg)
-    check = json.loads(ex.messages[-1]["content"])["dag_check"]
-    assert check == "Feasible: CRAFT_PICKAXE, BUILD_BRIDGE."
+    assert json.loads(ex.messages[-1]["content"])["dag_check"] == check
+
+
+def test_an_unknown_reasoning_style_is_refused():
+    with pytest.raises(
+        ValueError, match="dag_check: must be one of checklist, inventory, feasible"
+    ):
+        ds.DatasetConfig(dag_check="prose").validate()
 
 
 # ---- config -------------------------------------------------------------------------------------

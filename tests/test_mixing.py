@@ -671,6 +671,30 @@ def test_board_alias_semantic_shift_with_the_scripted_backend():
     assert np.array(out["weights"]) == pytest.approx(softmax_budget(ScriptedWeights(SPEC).logits))
 
 
+def test_a_shift_with_query_asks_once_at_the_rename_even_with_the_trigger_shut():
+    prompts_seen = []
+
+    def llm(prompt):
+        prompts_seen.append(prompt)
+        return json.dumps(REPLY)
+
+    for query in (False, True):
+        prompts_seen.clear()
+        board = MixingBoard(SPEC, MixingConfig(ema=False), ask=llm, threaded=False)
+        board.schedule_shift(3, {"workbench": "Furnace"}, query=query)
+        outs = [board.on_update(u, flat(1.0), 0.1, 1.0, 1.0) for u in range(6)]  # mastered
+        assert all(o["trigger"] is None for o in outs)  # the trigger never opens
+        if not query:
+            assert prompts_seen == [] and board.counters["queries"] == 0
+            continue
+        assert len(prompts_seen) == 1 and board.counters["shift_queries"] == 1
+        assert "Periodic check (no trigger)." in prompts_seen[0]
+        assert "w_furnace" in prompts_seen[0] and "w_workbench" not in prompts_seen[0]
+        applied = [o["intervention"] for o in outs if o["intervention"]]
+        assert [i["update"] for i in applied] == [4]  # answered at the next boundary
+        assert applied[0]["trigger"] == "semantic shift"
+
+
 def test_board_counts_unknown_keys_parse_failures_and_backend_failures():
     replies = iter(['{"w_wood": 3, "w_workbench": 1}', "sorry, no idea"])
     board = MixingBoard(SPEC, ask=lambda p: next(replies), threaded=False)

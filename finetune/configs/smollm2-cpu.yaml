@@ -12,6 +12,7 @@ base_model: smollm2
 trainer: cached
 dataset_n: 1200
 dataset_seed: 0
+dataset_dag_check: checklist # reason item by item in DAG order (docs/finetune.md)
 load_in_4bit: false          # fp32 weights: bitsandbytes' 4-bit on CPU only slows a 135M model down
 lora_r: 16
 lora_alpha: 32
@@ -19,7 +20,7 @@ lora_dropout: 0.05
 target_modules: [q_proj, k_proj, v_proj, o_proj, gate_proj, up_proj, down_proj]
 layers_to_transform: [22, 23, 24, 25, 26, 27, 28, 29]
 num_train_epochs: 1
-train_limit: 1000            # of the 2,160 (864 distinct); null: all of them, ~45 min
+train_limit: null            # all 2,160 (1,080 distinct)
 eval_limit: 24               # the trainer's eval loss; `finetune eval` scores all 120
 per_device_train_batch_size: 1   # one unpadded example per pass
 gradient_accumulation_steps: 4
@@ -31,5 +32,5 @@ bf16: true                   # bf16 autocast where the CPU has native bf16 (AVX-
 max_length: 1024
 gradient_checkpointing: false  # not used by the cached trainer
 logging_steps: 10
-save_steps: 100
+save_steps: 90
 torch_threads: 2

@@ -1031,6 +1031,7 @@ class MixingBoard:
         "backend_failures",
         "superseded",
         "rollbacks",
+        "shift_queries",
     )
 
     def __init__(
@@ -1059,7 +1060,7 @@ class MixingBoard:
         n = len(spec.targets)
         self.weights = np.full(n, self.K / n, np.float64)
         self.aliases: dict[str, str] = dict(spec.display_names)
-        self._shift: tuple[int, dict[str, str]] | None = None
+        self._shift: tuple[int, dict[str, str], bool] | None = None
         self.scripted: ScriptedWeights | None = None
         self.bridge: WeightBridge | None = None
         common = {"max_retries": cfg.max_retries, "backoff_base_s": cfg.backoff_base_s}
@@ -1098,9 +1099,14 @@ class MixingBoard:
         weight_keys(self.spec, {**self.aliases, target_name: new_display})  # no key collision
         self.aliases[target_name] = new_display  # in place: the scripted backend reads it live
 
-    def schedule_shift(self, at_update: int | None, aliases: Mapping[str, str]) -> None:
+    def schedule_shift(
+        self, at_update: int | None, aliases: Mapping[str, str], *, query: bool = False
+    ) -> None:
         """Semantic shift at an update (thesis 7.4.3): the aliases are checked now (unknown
-        target, empty name, key collision -> ValueError) and applied by ``on_update(at_update)``."""
+        target, empty name, key collision -> ValueError) and applied by ``on_update(at_update)``.
+        ``query``: at that update also ask the commander once with the renamed report (a
+        "Periodic check"), whether or not the critic trigger fires; a converged run keeps the
+        trigger shut, so without it the LLM may never see the new names."""
         if at_update is None or not aliases:
             self._shift = None
             return
@@ -1112,7 +1118,7 @@ class MixingBoard:
             if not isinstance(display, str) or not display.strip():
                 raise ValueError(f"shift: target '{target}' needs a non-empty display name")
         weight_keys(self.spec, {**self.aliases, **aliases})
-        self._shift = (int(at_update), dict(aliases))
+        self._shift = (int(at_update), dict(aliases), bool(query))
 
     def report(
         self,
@@ -1158,7 +1164,8 @@ class MixingBoard:
         :class:`TriggerResult` as a dict, or None), ``queries`` (the replies taken, for query
         logs), ``parse_error`` and ``counters``. Every value is plain JSON-able Python."""
         shift = self._shift
-        if shift is not None and update == shift[0]:
+        shifted = shift is not None and update == shift[0]
+        if shifted:
             for target, display in shift[1].items():
                 self.set_alias(target, display)
         tm, tv = _agents(td_mean), _agents(td_var)
@@ -1236,6 +1243,12 @@ class MixingBoard:
                 self.last_prompt = prompt
                 self.counters["queries"] += 1
                 self.bridge.submit(prompt, tag=res)
+        if shifted and shift[2] and res is None and self.bridge is not None:
+            prompt = self.report(None, completion, tm, tv)  # "Periodic check (no trigger)."
+            self.last_prompt = prompt
+            self.counters["queries"] += 1
+            self.counters["shift_queries"] += 1
+            self.bridge.submit(prompt, tag="semantic shift")
 
         # 4. shaping decay
         self.lambda_value = self.lam.step(completion)

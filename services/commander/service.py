@@ -51,7 +51,9 @@ class CommanderService:
                 scripted=tc.commander.backend == "scripted",
             )  # fmt: skip
             try:  # the config's semantic shift (7.4.3), validated now rather than at the update
-                self.board.schedule_shift(tc.shift.at_update, tc.shift.aliases)
+                self.board.schedule_shift(
+                    tc.shift.at_update, tc.shift.aliases, query=tc.shift.query
+                )
             except ValueError as exc:
                 raise ConfigError(f"config: shift: {exc}") from None
             ctx.bus.subscribe(ctx.key(topics.STATS), self._on_stats)

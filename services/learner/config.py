@@ -83,6 +83,10 @@ class ShiftConfig:
     space only; null: no shift."""
     aliases: dict = field(default_factory=dict)
     """target name -> new display name, e.g. {workbench: Furnace} or {workbench: Zylorg}."""
+    query: bool = False
+    """Also ask the commander once at ``at_update`` with the renamed report, whatever the
+    critic trigger says. Off by default (the thesis renames only); a converged run keeps the
+    trigger shut, so without it an LLM may never see the new names (docs/results.md)."""
 
 
 @dataclass
