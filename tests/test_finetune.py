@@ -202,7 +202,7 @@ def test_presets_load_and_table6():
     cpu = load_config(CONFIGS / "smollm2-cpu.yaml")
     assert (cpu.base_model, cpu.trainer, cpu.layers_to_transform) == (
         "smollm2", "cached", list(range(22, 30)))  # fmt: skip
-    assert (cpu.num_train_epochs, cpu.train_limit) == (1, 1000)
+    assert (cpu.num_train_epochs, cpu.train_limit) == (1, None)
 
 
 def test_config_errors_name_file_line_and_key():
