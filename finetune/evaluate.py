@@ -59,7 +59,7 @@ def default_data_dir(meta: dict) -> Path | None:
     return None
 
 
-def reply_segments(spec: WorldSpec, *, reflection: bool, text_tokens: int = 96):
+def reply_segments(spec: WorldSpec, *, reflection: bool, text_tokens: int = 128):
     """The constrained template of a reply: the same keys, in the same order, as the dataset's
     replies (``prompts.reply_keys``); free text for reasoning keys, a choice of option names."""
     from dagcraft.services.commander.hf import Segment
@@ -127,7 +127,7 @@ class _Scorer:
         correct = int((pred_logits.argmax(-1) == target).sum())
         return float(ce), correct, len(target)
 
-    def greedy(self, messages: list[dict], max_new_tokens: int = 160) -> str:
+    def greedy(self, messages: list[dict], max_new_tokens: int = 240) -> str:
         torch = self.torch
         ids = self._ids(self.tok.apply_chat_template(messages[:-1], tokenize=True,
                                                      add_generation_prompt=True))  # fmt: skip
