@@ -229,6 +229,25 @@ def _tiny_cfg(out: Path, **kw):
     return cfg
 
 
+def test_the_built_in_dataset_is_rebuilt_when_its_settings_change(tmp_path):
+    from dagcraft.finetune.train import dataset_dir
+
+    def first_check(d):
+        return json.loads(ds.read_jsonl(d / "val.jsonl")[0]["messages"][-1]["content"])["dag_check"]
+
+    cfg = _tiny_cfg(tmp_path, dataset_n=60, dataset_dag_check="feasible")
+    d = dataset_dir(cfg)
+    before = first_check(d)
+    assert before.startswith("Feasible: ")
+    mtime = (d / "train.jsonl").stat().st_mtime_ns
+    assert dataset_dir(cfg) == d and (d / "train.jsonl").stat().st_mtime_ns == mtime  # reused
+    cfg.dataset_dag_check = "checklist"
+    dataset_dir(cfg)
+    after = first_check(d)
+    assert after != before and after.endswith(before)  # the same state, reasoned item by item
+    assert json.loads((d / "stats.json").read_text())["config"]["dag_check"] == "checklist"
+
+
 def test_label_masking_covers_exactly_the_reply(tmp_path):
     from dagcraft.finetune.train import build_trainer
 
