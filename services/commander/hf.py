@@ -13,7 +13,10 @@ read the copy in about a second.
     {"dag_check": "<free text>", "agent_0_option": "<OPTION>", "agent_1_option": "<OPTION>"}
 
 Literal segments are written by us, not sampled. Free text is generated greedily with the quote
-character banned (so it cannot break the string) up to ``reasoning_tokens`` tokens. Each option is
+character banned (so it cannot break the string) up to ``reasoning_tokens`` tokens; it ends on a
+quote token or on a token that ends the text and starts what follows (SmolLM2 has single tokens
+such as ``.",``: a model trained on our replies ends its reasoning with one, and banning it made
+the model run on past its last sentence). Each option is
 generated over a *trie* of the tokenized allowed names (``prefix_allowed_tokens_fn``): at every step
 only tokens that continue some allowed name are permitted, and the name ends with its closing
 quote. The output is therefore always valid JSON naming allowed options; the caller still checks
@@ -198,7 +201,10 @@ class ConstrainedDecoder:
         self.text_ok = [i for i, s in enumerate(texts) if _free_text_ok(s) and i not in special]
         num = re.compile(r"^ ?-?[0-9.]*$")
         self.number_ok = [i for i, s in enumerate(texts) if s and i not in special and num.match(s) and s.strip()]  # fmt: skip
+        self._texts = texts
         self._tries: dict[tuple[str, ...], TokenTrie] = {}
+        self._closers: dict[str, dict[int, int]] = {}
+        self._carry = ""  # characters of the coming literals already fed (by a closing token)
         self._past = None  # the KV cache of the tokens in self._fed
         self._fed: list[int] = []
         self._pending: list[int] = []
@@ -232,12 +238,26 @@ class ConstrainedDecoder:
         self.prefix_reused += keep
         self._pending = ids[keep:]
         text = ""
-        for seg in segments:
+        self._carry = ""
+        for i, seg in enumerate(segments):
             if seg.kind == "literal":
                 piece = seg.value
-                self._pending += self.tok.encode(piece, add_special_tokens=False)
+                carry = self._carry  # what a closing token already fed of the literals
+                if carry.startswith(piece):
+                    rest, self._carry = "", carry[len(piece) :]
+                else:
+                    rest = piece[len(carry) :] if piece.startswith(carry) else piece
+                    self._carry = ""
+                if rest:
+                    self._pending += self.tok.encode(rest, add_special_tokens=False)
             elif seg.kind == "text":
-                piece = self._free(self.text_ok, self._quote, seg.max_tokens)
+                follow = ""
+                for nxt in segments[i + 1 :]:
+                    if nxt.kind != "literal":
+                        break
+                    follow += nxt.value
+                piece = self._free(self.text_ok, self._quote, seg.max_tokens,
+                                   closers=self._closing_tokens(follow))  # fmt: skip
             elif seg.kind == "number":
                 piece = self._free(self.number_ok, self._number_end, seg.max_tokens).strip()
                 if not _is_number(piece):
@@ -266,20 +286,50 @@ class ConstrainedDecoder:
         self._past, self._pending = res.cache, []
         return res.logits[0, -1]
 
-    def _free(self, allowed: list[int], end: list[int], max_tokens: int) -> str:
-        """Greedy tokens from ``allowed`` until an ``end`` token or ``max_tokens`` (the end token
-        is not kept: the caller writes the closing literal itself)."""
+    def _closing_tokens(self, follow: str) -> dict[int, int]:
+        """Tokens that end a free text and begin ``follow`` (the literals after it, which start
+        with the closing quote): token id -> the length of its text part. E.g. ``.",`` for
+        ``follow = '", "agent_0_option": "'``."""
+        if not follow.startswith('"'):
+            return {}
+        got = self._closers.get(follow)
+        if got is None:
+            got = {}
+            for i, s in enumerate(self._texts):
+                q = s.find('"')
+                if (
+                    q >= 0
+                    and len(s) > 1
+                    and follow.startswith(s[q:])
+                    and (q == 0 or _free_text_ok(s[:q]))
+                ):
+                    got[i] = q
+            self._closers[follow] = got
+        return got
+
+    def _free(self, allowed: list[int], end: list[int], max_tokens: int,
+              closers: dict[int, int] | None = None) -> str:  # fmt: skip
+        """Greedy tokens from ``allowed`` until an ``end`` token, a closing token (``closers``:
+        its text part is kept and the rest counts as fed of the literals that follow) or
+        ``max_tokens`` (an end token is not kept: the caller writes the closing literal)."""
+        closers = closers or {}
         out: list[int] = []
-        ok = self.torch.tensor(allowed + end)
+        ok = self.torch.tensor(allowed + end + [c for c in closers if c not in end])
+        tail = ""
         with self.torch.no_grad():
             for _ in range(max_tokens):
                 logits = self._step()
                 t = int(ok[int(self.torch.argmax(logits[ok]))])
                 if t in end:
                     break
+                if t in closers:
+                    q = closers[t]
+                    tail, self._carry = self._texts[t][:q], self._texts[t][q:]
+                    self._pending = [t]
+                    break
                 out.append(t)
                 self._pending = [t]
-        return self.tok.decode(out)
+        return self.tok.decode(out) + tail
 
     def _choose(self, choices: tuple[str, ...]) -> str:
         """Greedy decoding over the trie of ``choices``; a token with only one continuation is
