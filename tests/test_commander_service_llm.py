@@ -82,8 +82,8 @@ def test_the_commander_service_schedules_the_configs_semantic_shift(tmp_path):
     from dagcraft.yamlpos import ConfigError
 
     svc = _service(tmp_path, "mode: mixing\ncommander: {backend: scripted}\n"
-                   "shift: {at_update: 500, aliases: {workbench: Furnace}}\n")  # fmt: skip
-    assert svc.board._shift == (500, {"workbench": "Furnace"})
+                   "shift: {at_update: 500, aliases: {workbench: Furnace}, query: true}\n")  # fmt: skip
+    assert svc.board._shift == (500, {"workbench": "Furnace"}, True)
     with pytest.raises(ConfigError, match="unknown target 'workbenh'"):
         _service(tmp_path, "mode: mixing\ncommander: {backend: scripted}\n"
                  "shift: {at_update: 5, aliases: {workbenh: Furnace}}\n")  # fmt: skip
