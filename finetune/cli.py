@@ -46,7 +46,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--base-report", type=Path, default=None,
                    help="reuse the base model's scores from an earlier eval JSON (same examples)")  # fmt: skip
     q.add_argument("--modes", default="constrained,greedy",
-                   help="comma list of decoding modes: constrained, greedy")  # fmt: skip
+                   help="comma list of decoding modes: constrained, greedy, feasible "
+                        "(constrained to the DAG's options, the commander's constrain: feasible)")  # fmt: skip
     q.add_argument("--no-base", action="store_true", help="skip the base model")
     q.add_argument("--out", type=Path, default=None, help="JSON report (default: beside adapter)")
     q.add_argument("--threads", type=int, default=None, help="torch threads")

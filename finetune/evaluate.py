@@ -8,10 +8,12 @@ Per model and held-out example:
   argmax prediction is right);
 - **exact match**: the reply is parsed by the commander's own parser
   (``replies.parse_assignment``, which also rejects DAG-infeasible options) and the options are
-  compared with the oracle's label, in two decoding modes:
+  compared with the oracle's label, in up to three decoding modes:
   ``greedy`` = plain ``generate()`` (what the thesis measured: a reply that does not parse is a
-  miss) and ``constrained`` = the commander's ``ConstrainedDecoder`` (always valid JSON naming
-  real options: what the hf backend does at run time).
+  miss), ``constrained`` = the commander's ``ConstrainedDecoder`` (always valid JSON naming
+  real options: what the hf backend does at run time) and ``feasible`` = the same decoder with
+  the option choices limited to what the DAG allows for the inventory (the backend's
+  ``constrain: feasible``; a reply that ``constrained`` gets right is right here too).
 
 Results are split by phase, by whether the prompt had the synthetic failure prior (the
 "reflection prefix"), by SOA, and by whether the inventory appears in the training set at all.
@@ -39,7 +41,7 @@ from dagcraft.world import WorldSpec, load_world
 
 log = logging.getLogger("dagcraft.finetune")
 
-MODES = ("constrained", "greedy")
+MODES = ("constrained", "greedy", "feasible")
 
 
 def adapter_meta(adapter: str | Path | None) -> dict:
@@ -59,12 +61,16 @@ def default_data_dir(meta: dict) -> Path | None:
     return None
 
 
-def reply_segments(spec: WorldSpec, *, reflection: bool, text_tokens: int = 128):
+def reply_segments(spec: WorldSpec, *, reflection: bool, text_tokens: int = 128,
+                   bits: int | None = None):  # fmt: skip
     """The constrained template of a reply: the same keys, in the same order, as the dataset's
-    replies (``prompts.reply_keys``); free text for reasoning keys, a choice of option names."""
+    replies (``prompts.reply_keys``); free text for reasoning keys, a choice of option names
+    (with ``bits``: only the options the DAG allows for that inventory, the commander's
+    ``constrain: feasible``)."""
     from dagcraft.services.commander.hf import Segment
 
-    names = tuple(o.name + '"' for o in spec.options)
+    names = tuple(o.name + '"' for o in spec.options
+                  if bits is None or spec.option_feasible(o.index, bits))  # fmt: skip
     segs = []
     for i, key in enumerate(prompts.reply_keys(spec, reflection=reflection)):
         segs.append(Segment("literal", ("{" if i == 0 else ", ") + f'"{key}": "'))
@@ -140,12 +146,13 @@ class _Scorer:
             )  # fmt: skip
         return self.tok.decode(out[0, len(ids) :], skip_special_tokens=True)
 
-    def constrained(self, messages: list[dict], reflection: bool) -> str:
+    def constrained(self, messages: list[dict], reflection: bool, bits: int | None = None) -> str:
         from dagcraft.services.commander.hf import ConstrainedDecoder
 
         if self._decoder is None:
             self._decoder = ConstrainedDecoder(self.model, self.tok)
-        return self._decoder.render(messages[:-1], reply_segments(self.spec, reflection=reflection))
+        segs = reply_segments(self.spec, reflection=reflection, bits=bits)
+        return self._decoder.render(messages[:-1], segs)
 
 
 OUTCOMES = ("match", "wrong", "infeasible", "unparseable")
@@ -218,8 +225,9 @@ def score_model(model, tok, spec: WorldSpec, records: Sequence[dict], train_bits
         for mode in modes:
             if mode == "greedy":
                 text = scorer.greedy(msgs)
-            else:
-                text = scorer.constrained(msgs, bool(meta["reflection_prompt"]))
+            else:  # constrained (any option name) or feasible (only the DAG's options)
+                bits = meta["bits"] if mode == "feasible" else None
+                text = scorer.constrained(msgs, bool(meta["reflection_prompt"]), bits)
             row[mode] = {"reply": text, "outcome": outcome(spec, text, meta)}
         rows.append(row)
     return {

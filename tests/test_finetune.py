@@ -332,9 +332,18 @@ def test_eval_reports_both_models(tiny_run, spec):
     assert set(report["models"]) == {"base", "adapter"}
     for res in report["models"].values():
         assert res["n"] == 3 and 0.0 <= res["mean_token_accuracy"] <= 1.0
-        for mode in ("constrained", "greedy"):
+        for mode in ("constrained", "greedy", "feasible"):
             assert res["exact_match"][mode]["all"]["n"] == 3
         assert res["outcomes"]["constrained"]["unparseable"] == 0  # constrained JSON always parses
+        # limited to the DAG's options: never infeasible, and right wherever constrained was
+        assert (
+            res["outcomes"]["feasible"]["infeasible"]
+            == res["outcomes"]["feasible"]["unparseable"]
+            == 0
+        )
+        for row in res["examples"]:
+            if row["constrained"]["outcome"] == "match":
+                assert row["feasible"]["outcome"] == "match"
         assert sum(res["outcomes"]["greedy"].values()) == 3
     assert "exact match greedy: all (n=3)" in table(report)
     # outcomes: the parser's verdict, with the DAG check told apart from bad JSON
