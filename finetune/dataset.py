@@ -28,10 +28,10 @@ Pipeline, each step deterministic for a seed:
    commander uses at run time, so the training text is exactly the inference text.
 8. **Split** 90/10 at random, then the train part duplicated (x2): 2,160 / 120 for 1,200.
 
-Replies carry a state-derived ``dag_check`` rather than free prose: the inventory restated item
-by item, then the feasible options ("wood: 1, stone: 0, ... Feasible: COLLECT_STONE."). It is
-honest reasoning the model can learn exactly; the restatement turns "read nine values scattered
-in a long prompt" into copying them (easy for a small model) and reading them nearby.
+Replies carry a state-derived ``dag_check`` rather than free prose (``DatasetConfig.dag_check``):
+by default a checklist over the subtasks in DAG order ("wood 1 done; stone 0 ready; pickaxe 0
+needs wood 1 stone 0 blocked; ... Feasible: COLLECT_STONE, BUILD_BRIDGE."), honest reasoning
+the model can learn exactly, each step one lookup of a value it can copy.
 """
 
 from __future__ import annotations
@@ -170,7 +170,8 @@ def dag_check_text(spec: WorldSpec, bits: int, style: str = "checklist") -> str:
     """The reply's reasoning for the inventory ``bits`` (``DatasetConfig.dag_check``), ending
     with the options the DAG allows now, in topological order."""
     order = [spec.subtask_by_name[n] for n in spec.topo_order]
-    feasible = [s for s in order if s in spec.available(bits)]
+    available = spec.available(bits)
+    feasible = [s for s in order if s in available]
     names = ", ".join(s.option for s in feasible) or "none (all done)"
     if style == "feasible":
         return f"Feasible: {names}."

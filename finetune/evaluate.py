@@ -63,24 +63,14 @@ def default_data_dir(meta: dict) -> Path | None:
 
 def reply_segments(spec: WorldSpec, *, reflection: bool, text_tokens: int = 128,
                    bits: int | None = None):  # fmt: skip
-    """The constrained template of a reply: the same keys, in the same order, as the dataset's
-    replies (``prompts.reply_keys``); free text for reasoning keys, a choice of option names
-    (with ``bits``: only the options the DAG allows for that inventory, the commander's
-    ``constrain: feasible``)."""
-    from dagcraft.services.commander.hf import Segment
+    """The constrained template of a reply, exactly the hf backend's
+    (``llm.assignment_format`` + ``llm.constrained_segments``): the dataset's keys in its order,
+    free text for reasoning keys, a choice of option names (with ``bits``: only the options the
+    DAG allows for that inventory, the commander's ``constrain: feasible``)."""
+    from dagcraft.services.commander.llm import assignment_format, constrained_segments
 
-    names = tuple(o.name + '"' for o in spec.options
-                  if bits is None or spec.option_feasible(o.index, bits))  # fmt: skip
-    segs = []
-    for i, key in enumerate(prompts.reply_keys(spec, reflection=reflection)):
-        segs.append(Segment("literal", ("{" if i == 0 else ", ") + f'"{key}": "'))
-        if key.startswith("agent_"):
-            segs.append(Segment("choice", choices=names))
-        else:
-            segs.append(Segment("text", max_tokens=text_tokens))
-            segs.append(Segment("literal", '"'))
-    segs.append(Segment("literal", "}"))
-    return segs
+    fmt = assignment_format(spec, reflection=reflection, bits=bits)
+    return constrained_segments(fmt, text_tokens)
 
 
 class _Scorer:

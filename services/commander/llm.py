@@ -75,6 +75,26 @@ class ReplyFormat:
         return {"type": "object", "properties": props, "required": [f[0] for f in self.fields]}
 
 
+def constrained_segments(fmt: ReplyFormat, text_tokens: int) -> list:
+    """The :class:`~dagcraft.services.commander.hf.ConstrainedDecoder` template of a reply
+    format: literal keys, free text (up to ``text_tokens``), a choice of names, or a number."""
+    from dagcraft.services.commander.hf import Segment
+
+    segs: list = []
+    for i, (key, kind, choices) in enumerate(fmt.fields):
+        sep = "{" if i == 0 else ", "
+        if kind == TEXT:
+            segs += [Segment("literal", f'{sep}"{key}": "'),
+                     Segment("text", max_tokens=text_tokens), Segment("literal", '"')]  # fmt: skip
+        elif kind == CHOICE:
+            segs += [Segment("literal", f'{sep}"{key}": "'),
+                     Segment("choice", choices=tuple(c + '"' for c in choices))]  # fmt: skip
+        else:
+            segs += [Segment("literal", f'{sep}"{key}": '), Segment("number", max_tokens=6)]
+    segs.append(Segment("literal", "}"))
+    return segs
+
+
 def assignment_format(spec: WorldSpec, *, reflection: bool, bits: int | None = None) -> ReplyFormat:
     """The assignment reply; with ``bits`` the choices are only the DAG-feasible options."""
     fields = []
@@ -556,20 +576,7 @@ class HFClient:
             return self._decoder
 
     def complete(self, messages: list[dict], fmt: ReplyFormat, timeout_s: float) -> str:
-        from dagcraft.services.commander.hf import Segment
-
-        segs: list = []
-        for i, (key, kind, choices) in enumerate(fmt.fields):
-            sep = "{" if i == 0 else ", "
-            if kind == TEXT:
-                segs += [Segment("literal", f'{sep}"{key}": "'),
-                         Segment("text", max_tokens=self.s.reasoning_tokens), Segment("literal", '"')]  # fmt: skip
-            elif kind == CHOICE:
-                segs += [Segment("literal", f'{sep}"{key}": "'),
-                         Segment("choice", choices=tuple(c + '"' for c in choices))]  # fmt: skip
-            else:
-                segs += [Segment("literal", f'{sep}"{key}": '), Segment("number", max_tokens=6)]
-        segs.append(Segment("literal", "}"))
+        segs = constrained_segments(fmt, self.s.reasoning_tokens)
         decoder = self.decoder
         import torch
 
