@@ -15,6 +15,8 @@ log = logging.getLogger("dagcraft.finetune")
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``finetune`` command (and its subcommands) to a ``dagcraft`` subparsers object."""
+    from dagcraft.finetune.dataset import DAG_CHECKS, DatasetConfig
+
     p = subparsers.add_parser("finetune", help="the commander's LoRA/QLoRA fine-tuning (6.9)")
     p.set_defaults(handler=run)
     fsub = p.add_subparsers(dest="finetune", required=True)
@@ -24,8 +26,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--out", type=Path, default=Path("data"), help="output folder")
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--n", type=int, default=1200, help="examples before split/duplication")
-    q.add_argument("--dag-check", choices=["checklist", "inventory", "feasible"],
-                   default="checklist", help="the replies' reasoning style (docs/finetune.md)")  # fmt: skip
+    q.add_argument("--dag-check", choices=DAG_CHECKS,
+                   default=DatasetConfig.dag_check, help="the replies' reasoning style (docs/finetune.md)")  # fmt: skip
 
     q = fsub.add_parser("train", help="LoRA/QLoRA SFT with TRL from a preset YAML")
     q.add_argument("--config", required=True,

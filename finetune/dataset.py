@@ -49,7 +49,7 @@ from dagcraft.services.sim.options import NONE, STALE, SUCCESS
 from dagcraft.world import WorldSpec, load_world
 
 TRIGGER_NAMES = {NONE: "working", SUCCESS: "finished", STALE: "stale"}
-DAG_CHECKS = ("checklist", "inventory", "feasible")
+DAG_CHECKS = ("named", "checklist", "inventory", "feasible")
 
 
 @dataclass
@@ -178,7 +178,7 @@ def dag_check_text(spec: WorldSpec, bits: int, style: str = "checklist") -> str:
     if style == "inventory":
         held = ", ".join(f"{k}: {v}" for k, v in spec.inventory_dict(bits).items())
         return f"{held}. Feasible: {names}."
-    if style != "checklist":
+    if style not in ("checklist", "named"):
         raise ValueError(f"dag_check: unknown style {style!r} (allowed: {', '.join(DAG_CHECKS)})")
     inv = spec.inventory_dict(bits)
     steps = []
@@ -188,8 +188,10 @@ def dag_check_text(spec: WorldSpec, bits: int, style: str = "checklist") -> str:
             continue
         needs = "".join(f" {n} {inv[n]}" for n in s.requires)
         ready = all(inv[n] for n in s.requires)
-        steps.append(f"{s.produces} 0{' needs' + needs if needs else ''} "
-                     f"{'ready' if ready else 'blocked'}")  # fmt: skip
+        verdict = "blocked"
+        if ready:
+            verdict = f"ready {s.option}" if style == "named" else "ready"
+        steps.append(f"{s.produces} 0{' needs' + needs if needs else ''} {verdict}")
     return f"{'; '.join(steps)}. Feasible: {names}."
 
 

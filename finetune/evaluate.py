@@ -61,7 +61,12 @@ def default_data_dir(meta: dict) -> Path | None:
     return None
 
 
-def reply_segments(spec: WorldSpec, *, reflection: bool, text_tokens: int = 128,
+TEXT_TOKENS = 160
+"""Free-text budget per reasoning key, as the adapter experiments' ``reasoning_tokens``: the
+longest checklist (the ``named`` style, an SOA-corrupted inventory) is ~140 SmolLM2 tokens."""
+
+
+def reply_segments(spec: WorldSpec, *, reflection: bool, text_tokens: int = TEXT_TOKENS,
                    bits: int | None = None):  # fmt: skip
     """The constrained template of a reply, exactly the hf backend's
     (``llm.assignment_format`` + ``llm.constrained_segments``): the dataset's keys in its order,

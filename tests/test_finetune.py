@@ -119,6 +119,7 @@ def test_labels_are_the_oracles(spec, default_data):
         # the reasoning walks the DAG (each item's value, an unheld item's needs and whether
         # they are had), then lists the DAG's feasible options
         check = json.loads(assistant["content"])["dag_check"]
+        style = ds.DatasetConfig().dag_check
         steps, feasible = check.split(". Feasible: ")
         inv = json.loads(prompts.inventory_text(spec, m["bits"]))
         for step, name in zip(steps.split("; "), spec.topo_order, strict=True):
@@ -130,14 +131,15 @@ def test_labels_are_the_oracles(spec, default_data):
             else:
                 ready = all(inv[n] for n in sub.requires)
                 needs = [w for n in sub.requires for w in (n, str(inv[n]))]
-                assert words[2:] == (["needs"] if needs else []) + needs + [
-                    "ready" if ready else "blocked"
-                ]
+                verdict = ["blocked"]
+                if ready:  # the named style also names the option a ready item's subtask is
+                    verdict = ["ready"] + ([sub.option] if style == "named" else [])
+                assert words[2:] == (["needs"] if needs else []) + needs + verdict
         names = [s.option for s in spec.available(m["bits"])]
         if names:
             assert set(feasible.rstrip(".").split(", ")) == set(names)
             ready = [spec.subtask_by_name[n].option for n, st in
-                     zip(spec.topo_order, steps.split("; "), strict=True) if st.endswith("ready")]  # fmt: skip
+                     zip(spec.topo_order, steps.split("; "), strict=True) if " ready" in st]  # fmt: skip
             assert feasible.rstrip(".").split(", ") == ready
         else:
             assert feasible == "none (all done)."
@@ -157,6 +159,14 @@ def test_labels_are_the_oracles(spec, default_data):
             "wood 1 done; stone 1 done; pickaxe 0 needs wood 1 stone 1 ready; iron 0 "
             "needs pickaxe 0 blocked; sword 0 needs iron 0 blocked; armor 0 needs iron "
             "0 blocked; bridge 0 needs wood 1 ready; enemy 0 needs bridge 0 sword 0 "
+            "armor 0 blocked; gold 0 needs enemy 0 blocked. Feasible: CRAFT_PICKAXE, "
+            "BUILD_BRIDGE.",
+        ),
+        (
+            "named",
+            "wood 1 done; stone 1 done; pickaxe 0 needs wood 1 stone 1 ready CRAFT_PICKAXE; iron 0 "
+            "needs pickaxe 0 blocked; sword 0 needs iron 0 blocked; armor 0 needs iron "
+            "0 blocked; bridge 0 needs wood 1 ready BUILD_BRIDGE; enemy 0 needs bridge 0 sword 0 "
             "armor 0 blocked; gold 0 needs enemy 0 blocked. Feasible: CRAFT_PICKAXE, "
             "BUILD_BRIDGE.",
         ),
