@@ -303,6 +303,29 @@ def test_envs_in_the_same_state_are_asked_once():
     ).all()
 
 
+
+def test_answer_parts_gives_cached_states_first_then_one_part_per_query():
+    # three states: the wood+stone one already cached, two the model is asked (in order)
+    client = ScriptedClient([reply("CRAFT_PICKAXE", "BUILD_BRIDGE"),
+                             reply("COLLECT_WOOD", "COLLECT_STONE"), reply("IDLE", "MINE_IRON")])  # fmt: skip
+    backend = LLMBackend(SPEC, client)
+    backend.decide([state()])  # the cache now holds the wood+stone prompt
+    cmd = Commander(SPEC, backend)
+    bits = np.array([0, WOOD_STONE, SPEC.bits(["wood", "stone", "pickaxe"]), WOOD_STONE])
+    opts = np.tile([OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]], (4, 1))
+    trig = np.tile([SUCCESS, NONE], (4, 1))
+    parts = cmd.answer_parts(np.arange(10, 14), np.arange(4), bits, opts, trig, None)
+    first = next(parts)
+    assert len(client.calls) == 1  # the cached part came before any new query
+    assert first.env_ids.tolist() == [11, 13] and set(first.sources) == {SOURCE_CACHE}
+    assert (first.options == [OPT["CRAFT_PICKAXE"], OPT["BUILD_BRIDGE"]]).all()
+    rest = list(parts)
+    assert [p.env_ids.tolist() for p in rest] == [[10], [12]] and len(client.calls) == 3
+    assert rest[0].options.tolist() == [[OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]]]
+    assert rest[1].options.tolist() == [[OPT["IDLE"], OPT["MINE_IRON"]]]
+    assert [p.n_states for p in [first, *rest]] == [1, 1, 1]
+    assert backend.counters["decisions"] == 4 and backend.counters["cache_hits"] == 1
+
 def test_make_backend_builds_llm_backends_from_the_config():
     cfg = TrainConfig()
     cfg.commander.backend = "ollama"

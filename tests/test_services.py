@@ -223,13 +223,19 @@ def test_in_process_run_with_a_fake_commander(fake_run: FakeRun, spec) -> None:
     n_items, a = len(spec.items), spec.n_agents
     for asg in rec.msgs(topics.ASSIGNMENT):
         assert asg.reasoning == "fake" and set(asg.sources) == {SOURCE_LLM}
+        states = set()
         for j, rid in enumerate(asg.request_ids):
             rep = reports[rid]  # every assignment answers a recorded report
             k = list(rep.request_ids).index(rid)
             assert rep.env_ids[k] == asg.env_ids[j]
             bits = sum(c << i for i, c in enumerate(rep.inventory[k * n_items : (k + 1) * n_items]))
             assert tuple(asg.options[j * a : (j + 1) * a]) == tuple(planner.table[bits])
+            assert rid not in answered  # answered once
             answered[rid] = tuple(asg.options[j * a : (j + 1) * a])
+            states.add((bits, tuple(rep.options[k * a : (k + 1) * a]),
+                        tuple(rep.triggers[k * a : (k + 1) * a])))  # fmt: skip
+        # a slow (non-inline) backend's answers go out in parts, one per distinct state
+        assert len(states) == 1
     assert answered
     # every report got its assignment (only those of the last moments, when the commander
     # stopped on the learner's STOP with reports still queued, may go unanswered)
@@ -243,14 +249,14 @@ def test_in_process_run_with_a_fake_commander(fake_run: FakeRun, spec) -> None:
         for rid in decode(r).request_ids
     ]
     assert early and not set(early) - set(answered)
-    # publishing side: one query log per assignment, one assignment per report but for the
-    # last ones (after the STOP the sim ends its rollout, at most one report per step, while
-    # the commander is gone)
+    # publishing side: one query log per assignment, one assignment per distinct state asked,
+    # every report answered but the last ones (after the STOP the sim ends its rollout, at
+    # most one report per step, while the commander is gone)
     pub = fake_run.published
     n_asg = pub[topics.ASSIGNMENT.key("fake", worker=0)]
     n_rep = pub[topics.INVENTORY.key("fake", worker=0)]
     assert n_asg == pub[topics.QUERY_LOG.key("fake")]
-    assert 0 < n_asg <= n_rep <= n_asg + NUM_STEPS + 2
+    assert 0 < n_rep <= n_asg + NUM_STEPS + 2
     assert len(fake_run.backend.calls) >= n_asg
     # rollouts: one per update, the sim at most max_policy_lag (+ the one in flight) ahead
     n_ro = pub[topics.ROLLOUT.key("fake", worker=0)]

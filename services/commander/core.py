@@ -96,17 +96,38 @@ class Commander:
         self.key_on_inventory_only = backend.name == "oracle" or dedup_triggers
         self.counters = {"requests": 0, "states": 0}
 
-    def answer(self, env_ids, request_ids, bits, options, triggers, ages=None) -> Answer:
-        k = len(env_ids)
-        self.counters["requests"] += k
+    def _group(self, bits, options, triggers, ages) -> dict[State, list[int]]:
+        """The distinct states of a request batch and the rows of each."""
         keys: dict[State, list[int]] = {}
-        for i in range(k):
+        for i in range(len(bits)):
             if self.key_on_inventory_only:
                 st = State(int(bits[i]), (), ())
             else:
                 st = State(int(bits[i]), tuple(int(o) for o in options[i]), tuple(int(t) for t in triggers[i]),
                            tuple(int(a) for a in ages[i]) if ages is not None else ())  # fmt: skip
             keys.setdefault(st, []).append(i)
+        return keys
+
+    def _part(self, decided, keys, env_ids, request_ids) -> Answer:
+        """The Answer for the rows of the ``decided`` (state, decision) pairs."""
+        rows = [i for st, _ in decided for i in keys[st]]
+        out = np.empty((len(rows), self.spec.n_agents), np.intp)
+        src = np.empty(len(rows), np.int8)
+        at = 0
+        for st, dec in decided:
+            n = len(keys[st])
+            out[at : at + n] = dec.options
+            src[at : at + n] = dec.source
+            at += n
+        rows_a = np.asarray(rows, np.intp)
+        return Answer(np.asarray(env_ids)[rows_a], np.asarray(request_ids)[rows_a], out, src,
+                      len(decided))  # fmt: skip
+
+    def answer(self, env_ids, request_ids, bits, options, triggers, ages=None) -> Answer:
+        """One Answer for the whole batch (rows in request order)."""
+        k = len(env_ids)
+        self.counters["requests"] += k
+        keys = self._group(bits, options, triggers, ages)
         states = list(keys)
         decisions = self.backend.decide(states)
         self.counters["states"] += len(states)
@@ -117,6 +138,23 @@ class Commander:
             out[rows] = dec.options
             src[rows] = dec.source
         return Answer(np.asarray(env_ids), np.asarray(request_ids), out, src, len(states))
+
+    def answer_parts(self, env_ids, request_ids, bits, options, triggers, ages=None):
+        """The batch's answers in parts, each yielded as soon as it is decided: first every
+        state the backend answers without a query (its ``peek``: an LLM's prompt cache), then
+        one part per remaining state. A slow backend's service publishes each part, so an env
+        waits for its own state's query only, not for the whole batch's."""
+        self.counters["requests"] += len(env_ids)
+        keys = self._group(bits, options, triggers, ages)
+        self.counters["states"] += len(keys)
+        peek = getattr(self.backend, "peek", None)
+        known = {st: peek(st) for st in keys} if peek is not None else {}
+        hits = [(st, d) for st, d in known.items() if d is not None]
+        if hits:
+            yield self._part(hits, keys, env_ids, request_ids)
+        for st in keys:
+            if known.get(st) is None:
+                yield self._part([(st, self.backend.decide([st])[0])], keys, env_ids, request_ids)
 
 
 def make_backend(name: str, spec: WorldSpec, cfg=None) -> Backend:

@@ -298,30 +298,55 @@ class LLMBackend:
         with self._lock:
             return [self._decide_one(s) for s in states]
 
-    def _decide_one(self, st: State) -> Decision:
-        self.counters["decisions"] += 1
+    def peek(self, st: State) -> Decision | None:
+        """The decision for ``st`` if the cache holds it (no query), else None (counted as
+        nothing: ``decide`` asks later). The commander service answers these at once."""
+        with self._lock:
+            msgs = self._prompt(st)[2]
+            key = PromptCache.key(self.client.model, msgs)
+            if key not in self.cache.data:
+                return None
+            dec = self._cached(st, msgs, key)
+            self.counters["decisions"] += dec is not None
+            return dec
+
+    def _prompt(self, st: State):
         ps = prompts.PromptState(st.bits, tuple(st.options) or self.spec.initial_option_indices,
                                  tuple(st.triggers) or (0,) * self.spec.n_agents)  # fmt: skip
         reflect = self.s.reflection and ps.stale
         msgs = prompts.messages(self.spec, ps, reflection=reflect, stale_steps=self.s.stale_steps,
                                 display_names=self.display_names)  # fmt: skip
-        key = PromptCache.key(self.client.model, msgs)
+        return ps, reflect, msgs
+
+    def _cached(self, st: State, msgs: list[dict], key: str) -> Decision | None:
+        """The cache's decision for the prompt ``key`` if it holds a usable one."""
         hit = self.cache.get(key)
-        if hit is not None:
-            idx = self.spec.option_index
-            if all(n in idx for n in hit["options"]):
-                opts = tuple(idx[n] for n in hit["options"])
-                if all(self.spec.option_feasible(o, st.bits) for o in opts):
-                    self.counters["cache_hits"] += 1
-                    fell_back = bool(hit.get("fallback"))
-                    self.counters["fallbacks"] += fell_back
-                    self._record(QueryRecord("assignment", self.name, self.client.model,
-                                             msgs[-1]["content"], cache_hit=True,
-                                             reasoning=hit.get("reasoning", ""), fallback=fell_back,
-                                             parsed_json=json.dumps(hit["options"])))  # fmt: skip
-                    # a cached fallback is still a fallback (the report counts those)
-                    source = SOURCE_FALLBACK if fell_back else SOURCE_CACHE
-                    return Decision(opts, source, hit.get("reasoning", ""))
+        if hit is None:
+            return None
+        idx = self.spec.option_index
+        if not all(n in idx for n in hit["options"]):
+            return None
+        opts = tuple(idx[n] for n in hit["options"])
+        if not all(self.spec.option_feasible(o, st.bits) for o in opts):
+            return None
+        self.counters["cache_hits"] += 1
+        fell_back = bool(hit.get("fallback"))
+        self.counters["fallbacks"] += fell_back
+        self._record(QueryRecord("assignment", self.name, self.client.model,
+                                 msgs[-1]["content"], cache_hit=True,
+                                 reasoning=hit.get("reasoning", ""), fallback=fell_back,
+                                 parsed_json=json.dumps(hit["options"])))  # fmt: skip
+        # a cached fallback is still a fallback (the report counts those)
+        source = SOURCE_FALLBACK if fell_back else SOURCE_CACHE
+        return Decision(opts, source, hit.get("reasoning", ""))
+
+    def _decide_one(self, st: State) -> Decision:
+        self.counters["decisions"] += 1
+        ps, reflect, msgs = self._prompt(st)
+        key = PromptCache.key(self.client.model, msgs)
+        dec = self._cached(st, msgs, key)
+        if dec is not None:
+            return dec
         if not self.breaker.allow():
             self.counters["breaker_open_skips"] += 1
             return self._fallback(st, msgs, "the backend's circuit breaker is open")

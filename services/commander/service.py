@@ -2,7 +2,8 @@
 
 Reports from every sim worker go through a queue to one worker thread (so a slow backend
 never blocks Zenoh's callback threads); identical states in a report are answered once
-(``Commander``); each batch is logged as a CommanderQueryLog message (and so recorded).
+(``Commander``), an LLM's in parts as they are decided; each answer is logged as a
+CommanderQueryLog message (and so recorded).
 """
 
 from __future__ import annotations
@@ -138,12 +139,24 @@ class CommanderService:
         self.ctx.queue_depth = self.reports.qsize()
 
     def handle(self, worker: int, r: dict) -> None:
-        t0 = time.perf_counter()
-        ans = self.commander.answer(
-            r["env_ids"], r["request_ids"], r["bits"], r["options"], r["triggers"], r["ages"]
-        )
-        latency = time.perf_counter() - t0
-        first_id = int(r["request_ids"][0]) if len(r["request_ids"]) else 0
+        """Answer one report. A fast backend (the oracle) answers it in one message; a slow one
+        (an LLM) in parts, each published when decided (``Commander.answer_parts``): its cached
+        states at once, then one message per state it queries."""
+        args = (r["env_ids"], r["request_ids"], r["bits"], r["options"], r["triggers"], r["ages"])
+        if self.inline:
+            t0 = time.perf_counter()
+            self._publish(worker, self.commander.answer(*args), time.perf_counter() - t0)
+            return
+        parts = self.commander.answer_parts(*args)
+        while True:
+            t0 = time.perf_counter()
+            ans = next(parts, None)
+            if ans is None:
+                return
+            self._publish(worker, ans, time.perf_counter() - t0)
+
+    def _publish(self, worker: int, ans, latency: float) -> None:
+        first_id = int(ans.request_ids[0]) if len(ans.request_ids) else 0
         msg = codec.assignment_to_msg(ans, self.spec, run_id=self.cfg.run_id, sender=self.ctx.name,
                                       latency_s=latency, reasoning=self.commander.backend.name)  # fmt: skip
         self.ctx.publish(topics.ASSIGNMENT, msg, worker=worker)
