@@ -37,7 +37,7 @@ class FinetuneConfig:
     """Examples before the split (thesis 6.9.1), when the dataset is built here."""
     dataset_seed: int = 0
     """Seed of the dataset, when it is built here."""
-    dataset_dag_check: str = "checklist"
+    dataset_dag_check: str = "named"
     """The replies' reasoning style (``DatasetConfig.dag_check``), when the dataset is built here."""
     output_dir: str | None = None
     """Where the adapter, logs and TensorBoard events go; null: runs/finetune/<name>."""

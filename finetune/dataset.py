@@ -29,9 +29,10 @@ Pipeline, each step deterministic for a seed:
 8. **Split** 90/10 at random, then the train part duplicated (x2): 2,160 / 120 for 1,200.
 
 Replies carry a state-derived ``dag_check`` rather than free prose (``DatasetConfig.dag_check``):
-by default a checklist over the subtasks in DAG order ("wood 1 done; stone 0 ready; pickaxe 0
-needs wood 1 stone 0 blocked; ... Feasible: COLLECT_STONE, BUILD_BRIDGE."), honest reasoning
-the model can learn exactly, each step one lookup of a value it can copy.
+by default a checklist over the subtasks in DAG order that names the option of each ready item
+("wood 1 done; stone 0 ready COLLECT_STONE; pickaxe 0 needs wood 1 stone 0 blocked; ...
+Feasible: COLLECT_STONE, BUILD_BRIDGE."), honest reasoning the model can learn exactly, each
+step one lookup of a value it can copy.
 """
 
 from __future__ import annotations
@@ -70,14 +71,16 @@ class DatasetConfig:
     """How many times the training part is repeated (the thesis's 2x)."""
     stale_steps: int = 150
     """T_stale quoted by the reflection prompt (the commander's configured value)."""
-    dag_check: str = "checklist"
+    dag_check: str = "named"
     """What the reply's ``dag_check`` reasons before naming the feasible options:
-    ``checklist`` (default) walks the subtasks in DAG order, each item's value and, for an item
-    not had, the values of what it needs ("iron 0 needs pickaxe 1 ready; sword 0 needs iron 0
-    blocked; ..."), so every step is one lookup; ``inventory`` restates the nine values, then
-    the feasible list; ``feasible`` names the feasible options only (the thesis's one
-    sentence). With ``feasible`` SmolLM2-135M learned the format, not the decisions; with
-    ``inventory`` it copied the values but mapped them to options badly (docs/finetune.md)."""
+    ``named`` (default) walks the subtasks in DAG order, each item's value and, for an item
+    not had, the values of what it needs, and names the option of each ready item ("iron 0
+    needs pickaxe 1 ready MINE_IRON; sword 0 needs iron 0 blocked; ..."), so every step is one
+    lookup and the feasible list a copy; ``checklist`` is the same without the option names;
+    ``inventory`` restates the nine values, then the feasible list; ``feasible`` names the
+    feasible options only (the thesis's one sentence). SmolLM2-135M learned the format, not
+    the decisions, with ``feasible``; copied the values but mapped them to options badly with
+    ``inventory``; reached 94.2% with ``checklist`` and 100% with ``named`` (docs/finetune.md)."""
 
     def validate(self) -> None:
         checks = [
@@ -166,7 +169,7 @@ def phases(spec: WorldSpec) -> dict[int, list[int]]:
 # ---- reply texts ---------------------------------------------------------------------------------
 
 
-def dag_check_text(spec: WorldSpec, bits: int, style: str = "checklist") -> str:
+def dag_check_text(spec: WorldSpec, bits: int, style: str = "named") -> str:
     """The reply's reasoning for the inventory ``bits`` (``DatasetConfig.dag_check``), ending
     with the options the DAG allows now, in topological order."""
     order = [spec.subtask_by_name[n] for n in spec.topo_order]

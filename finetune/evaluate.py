@@ -163,6 +163,24 @@ def outcome(spec: WorldSpec, text: str, meta: dict) -> str:
     return "match" if list(parsed.options) == list(meta["label"]) else "wrong"
 
 
+REASONING_KEYS = (prompts.DAG_CHECK, prompts.REFLECTION)
+
+
+def reasoning_match(text: str, reference: str) -> dict[str, bool]:
+    """For each reasoning key of the dataset's reply (``dag_check``, ``reflection``): whether
+    the model's reply has exactly that text. Not part of exact match (the options are), but it
+    says whether the reasoning is the one trained (a wrong diagnosis can precede right options)."""
+    from dagcraft.services.commander.replies import extract_json
+
+    want = extract_json(reference)
+    try:
+        got = extract_json(text)
+    except ReplyError:
+        got = {}
+    return {k: str(got.get(k, "")).strip() == str(want[k]).strip()
+            for k in REASONING_KEYS if k in want}  # fmt: skip
+
+
 def _names_ok(spec: WorldSpec, text: str) -> bool:
     """Whether ``text`` is JSON naming a real option for every agent (feasible or not)."""
     from dagcraft.services.commander.replies import extract_json
@@ -183,6 +201,7 @@ def summarize(rows: Sequence[dict], modes: Sequence[str], train_bits: set[int]) 
     """Exact-match rates per split and outcome counts per mode, from scored rows."""
     exact: dict[str, dict] = {}
     outcomes: dict[str, dict] = {}
+    reasoning: dict[str, dict] = {}
     for mode in modes:
         groups: dict[str, list[bool]] = defaultdict(list)
         for r in rows:
@@ -199,7 +218,12 @@ def summarize(rows: Sequence[dict], modes: Sequence[str], train_bits: set[int]) 
             for k, v in sorted(groups.items(), key=lambda kv: (kv[0] != "all", kv[0]))
         }
         outcomes[mode] = {o: sum(r[mode]["outcome"] == o for r in rows) for o in OUTCOMES}
-    return {"exact_match": exact, "outcomes": outcomes}
+        hits: dict[str, list[bool]] = defaultdict(list)
+        for r in rows:
+            for k, ok in r[mode].get("reasoning", {}).items():
+                hits[k].append(ok)
+        reasoning[mode] = {k: {"n": len(v), "match": sum(v)} for k, v in hits.items()}
+    return {"exact_match": exact, "outcomes": outcomes, "reasoning": reasoning}
 
 
 def score_model(model, tok, spec: WorldSpec, records: Sequence[dict], train_bits: set[int],
@@ -223,7 +247,8 @@ def score_model(model, tok, spec: WorldSpec, records: Sequence[dict], train_bits
             else:  # constrained (any option name) or feasible (only the DAG's options)
                 bits = meta["bits"] if mode == "feasible" else None
                 text = scorer.constrained(msgs, bool(meta["reflection_prompt"]), bits)
-            row[mode] = {"reply": text, "outcome": outcome(spec, text, meta)}
+            row[mode] = {"reply": text, "outcome": outcome(spec, text, meta),
+                         "reasoning": reasoning_match(text, msgs[-1]["content"])}  # fmt: skip
         rows.append(row)
     return {
         "n": len(records),
@@ -294,6 +319,9 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
         for r, rec in zip(base_res["examples"], records, strict=True):
             for mode in modes:
                 r[mode]["outcome"] = outcome(spec, r[mode]["reply"], rec["meta"])
+                r[mode]["reasoning"] = reasoning_match(
+                    r[mode]["reply"], rec["messages"][-1]["content"]
+                )
         base_res.update(summarize(base_res["examples"], modes, train_bits))
         base_res.pop("invalid_replies", None)
         report["models"]["base"] = base_res
@@ -324,6 +352,11 @@ def table(report: dict) -> str:
     for mode in report["modes"]:
         for o in OUTCOMES[1:]:
             row(f"{o} replies ({mode})", [res[n]["outcomes"][mode][o] for n in names])
+        for k in REASONING_KEYS:
+            got = [res[n].get("reasoning", {}).get(mode, {}).get(k) for n in names]
+            if any(got):
+                row(f"{k} text = the dataset's ({mode})",
+                    [f"{g['match']}/{g['n']}" if g else "-" for g in got])  # fmt: skip
         keys = list(res[names[0]]["exact_match"][mode])
         for k in keys:
             cells = []

@@ -303,7 +303,6 @@ def test_envs_in_the_same_state_are_asked_once():
     ).all()
 
 
-
 def test_answer_parts_gives_cached_states_first_then_one_part_per_query():
     # three states: the wood+stone one already cached, two the model is asked (in order)
     client = ScriptedClient([reply("CRAFT_PICKAXE", "BUILD_BRIDGE"),
@@ -325,6 +324,7 @@ def test_answer_parts_gives_cached_states_first_then_one_part_per_query():
     assert rest[1].options.tolist() == [[OPT["IDLE"], OPT["MINE_IRON"]]]
     assert [p.n_states for p in [first, *rest]] == [1, 1, 1]
     assert backend.counters["decisions"] == 4 and backend.counters["cache_hits"] == 1
+
 
 def test_make_backend_builds_llm_backends_from_the_config():
     cfg = TrainConfig()

@@ -181,7 +181,7 @@ def test_reasoning_styles(spec, style, check):
 
 def test_an_unknown_reasoning_style_is_refused():
     with pytest.raises(
-        ValueError, match="dag_check: must be one of checklist, inventory, feasible"
+        ValueError, match="dag_check: must be one of named, checklist, inventory, feasible"
     ):
         ds.DatasetConfig(dag_check="prose").validate()
 
@@ -335,7 +335,7 @@ def test_export_merges_into_a_loadable_model(tiny_run, tmp_path):
 
 
 def test_eval_reports_both_models(tiny_run, spec):
-    from dagcraft.finetune.evaluate import evaluate, outcome, table
+    from dagcraft.finetune.evaluate import evaluate, outcome, reasoning_match, table
 
     _, out = tiny_run
     report = evaluate(adapter=out / "adapter", limit=3, out=out / "eval.json")
@@ -355,7 +355,15 @@ def test_eval_reports_both_models(tiny_run, spec):
             if row["constrained"]["outcome"] == "match":
                 assert row["feasible"]["outcome"] == "match"
         assert sum(res["outcomes"]["greedy"].values()) == 3
+        assert res["reasoning"]["greedy"]["dag_check"]["n"] == 3  # every reply has a dag_check
     assert "exact match greedy: all (n=3)" in table(report)
+    # reasoning: each of the reference's reasoning texts, compared exactly
+    ref = json.dumps({"reflection": "IDLE makes no progress.", "dag_check": "Feasible: X.",
+                      "agent_0_option": "IDLE", "agent_1_option": "IDLE"})  # fmt: skip
+    same = json.dumps({"reflection": "IDLE makes no progress.", "dag_check": "Feasible: Y.",
+                       "agent_0_option": "IDLE", "agent_1_option": "IDLE"})  # fmt: skip
+    assert reasoning_match(same, ref) == {"dag_check": False, "reflection": True}
+    assert reasoning_match("not json", ref) == {"dag_check": False, "reflection": False}
     # outcomes: the parser's verdict, with the DAG check told apart from bad JSON
     meta = {"bits": 0, "label": [0, 1]}
     for a0, a1, verdict in [("COLLECT_WOOD", "COLLECT_STONE", "match"),

@@ -4,15 +4,16 @@
 # all 7 projections) with CPU economies: LoRA only on the top 8 of 30 decoder layers, and the
 # cached trainer (finetune/cached.py), which runs the 22 frozen layers once per distinct example
 # and then trains only the adapted ones (LM head at the reply tokens only, bf16 autocast): ~1 s
-# a pass instead of ~2.9 s for a TRL step. The replies reason as a DAG checklist
-# (dataset_dag_check), which is what made the decisions learnable for a 135M model.
-# Measured 2026-12-14 (docs/benchmarks.md): 49 min (11 min caching); eval loss 0.0055.
+# a pass instead of ~2.9 s for a TRL step. The replies reason as a DAG checklist that names the
+# option of each ready item (dataset_dag_check: named), which is what made the decisions
+# learnable for a 135M model. Measured 2026-12-14 (docs/benchmarks.md): 50 min (12 min
+# caching); eval loss 0.0039; exact match 120/120 on the held-out states.
 name: smollm2-cpu
 base_model: smollm2
 trainer: cached
 dataset_n: 1200
 dataset_seed: 0
-dataset_dag_check: checklist # reason item by item in DAG order (docs/finetune.md)
+dataset_dag_check: named     # a DAG checklist naming the option at each ready item (docs/finetune.md)
 load_in_4bit: false          # fp32 weights: bitsandbytes' 4-bit on CPU only slows a 135M model down
 lora_r: 16
 lora_alpha: 32
