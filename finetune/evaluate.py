@@ -172,7 +172,10 @@ def reasoning_match(text: str, reference: str) -> dict[str, bool]:
     says whether the reasoning is the one trained (a wrong diagnosis can precede right options)."""
     from dagcraft.services.commander.replies import extract_json
 
-    want = extract_json(reference)
+    try:
+        want = extract_json(reference)
+    except ReplyError:  # a hand-edited dataset line: nothing to compare with
+        return {}
     try:
         got = extract_json(text)
     except ReplyError:

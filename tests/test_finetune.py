@@ -364,6 +364,7 @@ def test_eval_reports_both_models(tiny_run, spec):
                        "agent_0_option": "IDLE", "agent_1_option": "IDLE"})  # fmt: skip
     assert reasoning_match(same, ref) == {"dag_check": False, "reflection": True}
     assert reasoning_match("not json", ref) == {"dag_check": False, "reflection": False}
+    assert reasoning_match(same, "not json") == {}  # a broken reference line compares nothing
     # outcomes: the parser's verdict, with the DAG check told apart from bad JSON
     meta = {"bits": 0, "label": [0, 1]}
     for a0, a1, verdict in [("COLLECT_WOOD", "COLLECT_STONE", "match"),

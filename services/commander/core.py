@@ -109,35 +109,29 @@ class Commander:
         return keys
 
     def _part(self, decided, keys, env_ids, request_ids) -> Answer:
-        """The Answer for the rows of the ``decided`` (state, decision) pairs."""
-        rows = [i for st, _ in decided for i in keys[st]]
-        out = np.empty((len(rows), self.spec.n_agents), np.intp)
-        src = np.empty(len(rows), np.int8)
-        at = 0
+        """The Answer for the rows of the ``decided`` (state, decision) pairs, in request order."""
+        n = len(env_ids)
+        out = np.empty((n, self.spec.n_agents), np.intp)
+        src = np.empty(n, np.int8)
+        rows: list[int] = []
         for st, dec in decided:
-            n = len(keys[st])
-            out[at : at + n] = dec.options
-            src[at : at + n] = dec.source
-            at += n
-        rows_a = np.asarray(rows, np.intp)
-        return Answer(np.asarray(env_ids)[rows_a], np.asarray(request_ids)[rows_a], out, src,
-                      len(decided))  # fmt: skip
+            out[keys[st]] = dec.options
+            src[keys[st]] = dec.source
+            rows += keys[st]
+        env_ids, request_ids = np.asarray(env_ids), np.asarray(request_ids)
+        if len(rows) == n:  # the whole batch
+            return Answer(env_ids, request_ids, out, src, len(decided))
+        r = np.sort(np.asarray(rows, np.intp))
+        return Answer(env_ids[r], request_ids[r], out[r], src[r], len(decided))
 
     def answer(self, env_ids, request_ids, bits, options, triggers, ages=None) -> Answer:
         """One Answer for the whole batch (rows in request order)."""
-        k = len(env_ids)
-        self.counters["requests"] += k
+        self.counters["requests"] += len(env_ids)
         keys = self._group(bits, options, triggers, ages)
         states = list(keys)
         decisions = self.backend.decide(states)
         self.counters["states"] += len(states)
-        out = np.empty((k, self.spec.n_agents), np.intp)
-        src = np.empty(k, np.int8)
-        for st, dec in zip(states, decisions, strict=True):
-            rows = keys[st]
-            out[rows] = dec.options
-            src[rows] = dec.source
-        return Answer(np.asarray(env_ids), np.asarray(request_ids), out, src, len(states))
+        return self._part(list(zip(states, decisions, strict=True)), keys, env_ids, request_ids)
 
     def answer_parts(self, env_ids, request_ids, bits, options, triggers, ages=None):
         """The batch's answers in parts, each yielded as soon as it is decided: first every

@@ -147,13 +147,10 @@ class CommanderService:
             t0 = time.perf_counter()
             self._publish(worker, self.commander.answer(*args), time.perf_counter() - t0)
             return
-        parts = self.commander.answer_parts(*args)
-        while True:
-            t0 = time.perf_counter()
-            ans = next(parts, None)
-            if ans is None:
-                return
+        t0 = time.perf_counter()
+        for ans in self.commander.answer_parts(*args):
             self._publish(worker, ans, time.perf_counter() - t0)
+            t0 = time.perf_counter()
 
     def _publish(self, worker: int, ans, latency: float) -> None:
         first_id = int(ans.request_ids[0]) if len(ans.request_ids) else 0
