@@ -1,5 +1,5 @@
 # HRL (the Meta-Controller, thesis chapter 6) with the oracle commander on the default world:
-# the "programmed baseline" of 7.4.2. Table 7 values are the defaults (services/learner/config.py).
+# the "programmed baseline" of 7.4.2. Table 7 values are the defaults (dagcraft/config.py).
 name: hrl_oracle
 mode: hrl
 num_envs: 128

@@ -26,7 +26,7 @@ THESIS_QUERIES = (12_752, 14_036)
 
 def record_requests(config: str, *, max_steps: int, out: Path, seed: int = 0) -> Path:
     """Train HRL + oracle to 90% Gold, saving every request batch the sims sent."""
-    from dagcraft.services.learner.config import load_config
+    from dagcraft.config import load_config
     from dagcraft.train import build_trainer
 
     cfg = load_config(config)

@@ -266,9 +266,9 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 0
 
     if args.command == "up":
+        from dagcraft.config import load_config
         from dagcraft.launch import up
         from dagcraft.service import ServiceConfig
-        from dagcraft.services.learner.config import load_config
 
         train_cfg = load_config(args.config)  # validates the config before anything starts
         name = train_cfg.name
@@ -320,7 +320,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 0
 
     if args.command == "train":
-        from dagcraft.services.learner.config import load_config
+        from dagcraft.config import load_config
         from dagcraft.train import train
 
         cfg = _overrides(load_config(args.config), args)
@@ -381,7 +381,7 @@ def _dispatch(args: argparse.Namespace) -> int:
 
     if args.command == "bench" and args.bench == "train":
         from dagcraft.bench import bench_train, summarize_seeds
-        from dagcraft.services.learner.config import load_config
+        from dagcraft.config import load_config
 
         base = _overrides(load_config(args.config), args)
         if args.mode == "services":
@@ -451,7 +451,7 @@ def _bench_commander(args: argparse.Namespace) -> int:
         record_requests,
         requests_from_recording,
     )
-    from dagcraft.services.learner.config import load_config
+    from dagcraft.config import load_config
     from dagcraft.world import load_world
 
     cfg = load_config(args.config)

@@ -15,8 +15,9 @@ from itertools import count
 import numpy as np
 import torch
 
+from dagcraft.layout import state_from_raw
 from dagcraft.proto import pack_array, pb, unpack_array
-from dagcraft.rollout import Rollout, state_from_raw
+from dagcraft.rollout import Rollout
 from dagcraft.world import WorldSpec
 
 _SEQ = count(1)

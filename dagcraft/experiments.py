@@ -43,8 +43,8 @@ from typing import Any
 import yaml
 
 from dagcraft import codec, topics
+from dagcraft.config import CommanderConfig, TrainConfig, config_from_text
 from dagcraft.proto import pb
-from dagcraft.services.learner.config import CommanderConfig, TrainConfig, config_from_text
 from dagcraft.yamlpos import ConfigError, load_file
 
 log = logging.getLogger("dagcraft.experiments")

@@ -10,8 +10,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dagcraft.world import WorldSpec
-
 
 @dataclass
 class Rollout:
@@ -42,26 +40,3 @@ class Rollout:
     def real_steps(self) -> int:
         """Env steps actually simulated (paused steps excluded)."""
         return int(self.masks.sum())
-
-
-def obs_from_state(
-    spec: WorldSpec, state: np.ndarray, options: np.ndarray, mode: str
-) -> np.ndarray:
-    """Rebuild the agents' local observations from the global state: (..., S) and (..., A)
-    -> (..., A, obs_dim) float32 (the sim's own layout, ``write_obs``)."""
-    from dagcraft.services.sim.core import write_obs
-
-    dim = spec.obs_dim_hrl if mode == "hrl" else spec.obs_dim_mixing
-    out = np.empty((*state.shape[:-1], spec.n_agents, dim), np.float32)
-    return write_obs(spec, out, state, options, mode)
-
-
-def state_from_raw(spec: WorldSpec, raw: dict[str, np.ndarray]) -> np.ndarray:
-    """The float global state from the raw integer state arrays (``CraftSim.raw_state``)."""
-    from dagcraft.services.sim.core import write_state
-
-    lead = raw["bits"].shape
-    out = np.empty((*lead, spec.state_dim), np.float32)
-    return write_state(
-        spec, out, *(raw[k] for k in ("x", "y", "hp", "ex", "ey", "ehp", "bits", "t"))
-    )

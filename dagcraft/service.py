@@ -22,8 +22,8 @@ from pathlib import Path
 from dagcraft import metrics, topics
 from dagcraft.bus import Bus, warn_once
 from dagcraft.codec import header
+from dagcraft.config import TrainConfig, load_config
 from dagcraft.proto import pb
-from dagcraft.services.learner.config import TrainConfig, load_config
 from dagcraft.world import load_world
 
 log = logging.getLogger("dagcraft.service")

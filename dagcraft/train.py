@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from dagcraft.config import TrainConfig
 from dagcraft.services.commander.core import Commander, make_backend, make_weights_asker
-from dagcraft.services.learner.config import TrainConfig
 from dagcraft.services.learner.mappo import MAPPOLearner
 from dagcraft.services.learner.progress import EpisodeTracker, finish_stats
 from dagcraft.services.sim.worker import SimWorker

@@ -44,12 +44,12 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from dagcraft.contracts import Trigger
 from dagcraft.services.commander import prompts
 from dagcraft.services.commander.oracle import oracle_plan
-from dagcraft.services.sim.options import NONE, STALE, SUCCESS
 from dagcraft.world import WorldSpec, load_world
 
-TRIGGER_NAMES = {NONE: "working", SUCCESS: "finished", STALE: "stale"}
+TRIGGER_NAMES = {Trigger.NONE: "working", Trigger.SUCCESS: "finished", Trigger.STALE: "stale"}
 DAG_CHECKS = ("named", "checklist", "inventory", "feasible")
 
 
@@ -243,23 +243,26 @@ def _statuses(
     n = spec.n_agents
     while True:
         if stale_all:
-            triggers = [STALE] * n
+            triggers = [Trigger.STALE] * n
         else:
-            triggers = [rng.choice((NONE, SUCCESS, SUCCESS, STALE)) for _ in range(n)]
+            triggers = [
+                rng.choice((Trigger.NONE, Trigger.SUCCESS, Trigger.SUCCESS, Trigger.STALE))
+                for _ in range(n)
+            ]
         options = []
         for a in range(n):
             own = _agent_options(spec, a) or [spec.idle_index]
             done = [o for o in own if bits & spec.options[o].produces_bit]
-            if triggers[a] == SUCCESS and not done:
-                triggers[a] = STALE
-            if triggers[a] == SUCCESS:
+            if triggers[a] == Trigger.SUCCESS and not done:
+                triggers[a] = Trigger.STALE
+            if triggers[a] == Trigger.SUCCESS:
                 options.append(rng.choice(done))
-            elif triggers[a] == STALE:
+            elif triggers[a] == Trigger.STALE:
                 options.append(rng.choice(own))
             else:  # working: on something the DAG allows, or idle
                 ok = [o for o in own if spec.option_feasible(o, bits)] or [spec.idle_index]
                 options.append(rng.choice(ok))
-        if any(t != NONE for t in triggers):
+        if any(t != Trigger.NONE for t in triggers):
             return tuple(options), tuple(triggers)
 
 
@@ -285,7 +288,7 @@ def draw_example(
     state = prompts.PromptState(bits, options, triggers)
     reflection_prompt = prior or (state.stale and rng.random() < 0.5)
     if reflection_prompt and diagnosis is None:
-        stale = next(a for a, t in enumerate(triggers) if t == STALE)
+        stale = next(a for a, t in enumerate(triggers) if t == Trigger.STALE)
         diagnosis = diagnosis_text(spec, options[stale], bits)
     msgs = prompts.messages(
         spec, state, reflection=reflection_prompt, stale_steps=cfg.stale_steps, prior=prior_str

@@ -26,15 +26,18 @@ CHATML_TEMPLATE = (
 
 def corpus(world: str | None = None) -> list[str]:
     """Text to train the tokenizer on: every prompt part the commander can send."""
+    from dagcraft.contracts import Trigger
     from dagcraft.services.commander import prompts
-    from dagcraft.services.sim.options import NONE, STALE, SUCCESS
     from dagcraft.world import load_world
 
     spec = load_world(world)
     out = [prompts.system_prompt(spec)]
     for bits in range(0, 1 << len(spec.items), 7):
         opts = spec.initial_option_indices
-        for trig in ((SUCCESS,) + (NONE,) * (spec.n_agents - 1), (STALE,) * spec.n_agents):
+        for trig in (
+            (Trigger.SUCCESS,) + (Trigger.NONE,) * (spec.n_agents - 1),
+            (Trigger.STALE,) * spec.n_agents,
+        ):
             st = prompts.PromptState(bits, opts, trig)
             out.append(prompts.user_prompt(spec, st, reflection=True, stale_steps=150))
     out.append(prompts.reply_text(spec, opts, dag_check="wood and stone first", reflection="x"))

@@ -10,15 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from dagcraft.config import TrainConfig
+from dagcraft.contracts import Source, State, Trigger
 from dagcraft.services.commander import prompts
-from dagcraft.services.commander.core import (
-    SOURCE_CACHE,
-    SOURCE_FALLBACK,
-    SOURCE_LLM,
-    Commander,
-    State,
-    make_backend,
-)
+from dagcraft.services.commander.core import Commander, make_backend
 from dagcraft.services.commander.llm import (
     BackendError,
     CircuitBreaker,
@@ -30,8 +25,6 @@ from dagcraft.services.commander.llm import (
 )
 from dagcraft.services.commander.oracle import oracle_plan
 from dagcraft.services.commander.replies import ReplyError, extract_json, parse_assignment
-from dagcraft.services.learner.config import TrainConfig
-from dagcraft.services.sim.options import NONE, STALE, SUCCESS
 from dagcraft.world import load_world
 
 SPEC = load_world()
@@ -43,7 +36,7 @@ def reply(a0: str, a1: str, **extra) -> str:
     return json.dumps({"dag_check": "ok", "agent_0_option": a0, "agent_1_option": a1, **extra})
 
 
-def state(bits=WOOD_STONE, options=None, triggers=(SUCCESS, NONE)) -> State:
+def state(bits=WOOD_STONE, options=None, triggers=(Trigger.SUCCESS, Trigger.NONE)) -> State:
     opts = options or (OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"])
     return State(bits, tuple(opts), tuple(triggers))
 
@@ -57,7 +50,7 @@ def feasible(options, bits) -> bool:
 
 def test_assignment_prompt_has_the_thesis_sections_and_the_state():
     ps = prompts.PromptState(
-        WOOD_STONE, (OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]), (SUCCESS, NONE)
+        WOOD_STONE, (OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]), (Trigger.SUCCESS, Trigger.NONE)
     )
     msgs = prompts.messages(SPEC, ps, reflection=True, stale_steps=150)
     system, user = msgs[0]["content"], msgs[1]["content"]
@@ -71,14 +64,16 @@ def test_assignment_prompt_has_the_thesis_sections_and_the_state():
 
 
 def test_reflection_prompt_only_on_a_stale_trigger_and_only_when_enabled():
-    ps = prompts.PromptState(0, (OPT["MINE_IRON"], OPT["MINE_IRON"]), (STALE, STALE))
+    ps = prompts.PromptState(
+        0, (OPT["MINE_IRON"], OPT["MINE_IRON"]), (Trigger.STALE, Trigger.STALE)
+    )
     on = prompts.user_prompt(SPEC, ps, reflection=True, stale_steps=150)
     off = prompts.user_prompt(SPEC, ps, reflection=False, stale_steps=150)
     assert "### REFLECTION REQUIRED:" in on and "After 150 steps, NEITHER has succeeded." in on
     assert 'Agent 0 was assigned "MINE_IRON"' in on and '"reflection"' in on
     assert "REFLECTION" not in off
     # a success beside the stale agent is an ordinary assignment
-    mixed = prompts.PromptState(0, ps.options, (STALE, SUCCESS))
+    mixed = prompts.PromptState(0, ps.options, (Trigger.STALE, Trigger.SUCCESS))
     assert "REFLECTION" not in prompts.user_prompt(SPEC, mixed, reflection=True, stale_steps=150)
 
 
@@ -158,10 +153,10 @@ def test_any_reply_yields_a_valid_dag_feasible_decision(replies, bits, fallback)
     """The property of the issue: whatever the model says (or fails to say), the decision is a
     DAG-feasible assignment and nothing is raised."""
     backend = LLMBackend(SPEC, ScriptedClient(replies), LLMSettings(fallback=fallback))
-    (dec,) = backend.decide([state(bits=bits, triggers=(STALE, STALE))])
+    (dec,) = backend.decide([state(bits=bits, triggers=(Trigger.STALE, Trigger.STALE))])
     assert len(dec.options) == SPEC.n_agents
     assert feasible(dec.options, bits)
-    assert dec.source in (SOURCE_LLM, SOURCE_FALLBACK)
+    assert dec.source in (Source.LLM, Source.FALLBACK)
 
 
 def test_extract_json_survives_pathological_nesting():
@@ -176,7 +171,7 @@ def test_an_invalid_reply_gets_one_repair_that_quotes_the_error():
     client = ScriptedClient([reply("MINE_IRON", "IDLE"), reply("CRAFT_PICKAXE", "CRAFT_PICKAXE")])
     backend = LLMBackend(SPEC, client)
     (dec,) = backend.decide([state()])
-    assert dec.options == (OPT["CRAFT_PICKAXE"],) * 2 and dec.source == SOURCE_LLM
+    assert dec.options == (OPT["CRAFT_PICKAXE"],) * 2 and dec.source == Source.LLM
     assert len(client.calls) == 2
     repair_turns = client.calls[1][-2:]
     assert repair_turns[0]["role"] == "assistant"
@@ -193,7 +188,7 @@ def test_two_invalid_replies_fall_back_to_previous_options_kept_when_feasible():
     client = ScriptedClient(["garbage", "still garbage"])
     backend = LLMBackend(SPEC, client, LLMSettings(fallback="previous"))
     (dec,) = backend.decide([state(bits=bits)])
-    assert dec.source == SOURCE_FALLBACK
+    assert dec.source == Source.FALLBACK
     assert dec.options[1] == OPT["COLLECT_STONE"]  # kept
     assert dec.options[0] == oracle_plan(SPEC, bits)[0]  # no longer feasible: the oracle's
     recs = backend.drain_records()
@@ -214,12 +209,12 @@ def test_identical_prompts_are_answered_from_the_cache(tmp_path):
     backend = LLMBackend(SPEC, client, LLMSettings(cache_path=str(path)))
     first = backend.decide([state()])[0]
     again = backend.decide([state(), state()])
-    assert first.source == SOURCE_LLM and {d.source for d in again} == {SOURCE_CACHE}
+    assert first.source == Source.LLM and {d.source for d in again} == {Source.CACHE}
     assert len(client.calls) == 1 and backend.counters["cache_hits"] == 2
     backend.close()
     assert "COLLECT_WOOD" not in path.read_text()  # keys are hashes; values are option names
     reloaded = LLMBackend(SPEC, ScriptedClient(["never asked"]), LLMSettings(cache_path=str(path)))
-    assert reloaded.decide([state()])[0].source == SOURCE_CACHE
+    assert reloaded.decide([state()])[0].source == Source.CACHE
 
 
 def test_invalid_replies_are_cached_as_their_fallback_unless_disabled():
@@ -227,7 +222,7 @@ def test_invalid_replies_are_cached_as_their_fallback_unless_disabled():
     backend = LLMBackend(SPEC, client, LLMSettings(repair=False))
     first, again = backend.decide([state()])[0], backend.decide([state()])[0]
     assert len(client.calls) == 1 and again.options == first.options
-    assert again.source == SOURCE_FALLBACK and backend.counters["fallbacks"] == 2
+    assert again.source == Source.FALLBACK and backend.counters["fallbacks"] == 2
     assert backend.drain_records()[-1].cache_hit
     client = ScriptedClient(["garbage"])
     backend = LLMBackend(SPEC, client, LLMSettings(repair=False, cache_invalid=False))
@@ -239,8 +234,8 @@ def test_invalid_replies_are_cached_as_their_fallback_unless_disabled():
 def test_backend_errors_are_not_cached():
     client = ScriptedClient([BackendError("timeout"), reply("CRAFT_PICKAXE", "CRAFT_PICKAXE")])
     backend = LLMBackend(SPEC, client)
-    assert backend.decide([state()])[0].source == SOURCE_FALLBACK
-    assert backend.decide([state()])[0].source == SOURCE_LLM
+    assert backend.decide([state()])[0].source == Source.FALLBACK
+    assert backend.decide([state()])[0].source == Source.LLM
 
 
 def test_lru_evicts_the_least_recently_used():
@@ -275,8 +270,8 @@ def test_a_down_backend_is_skipped_while_the_breaker_is_open():
     client = ScriptedClient([BackendError("connection refused")])
     backend = LLMBackend(SPEC, client, LLMSettings(breaker_failures=2, breaker_cooldown_s=60))
     for bits in (0, 1, 2, 3):  # distinct states: no cache
-        (dec,) = backend.decide([state(bits=bits, triggers=(STALE, STALE))])
-        assert dec.source == SOURCE_FALLBACK and feasible(dec.options, bits)
+        (dec,) = backend.decide([state(bits=bits, triggers=(Trigger.STALE, Trigger.STALE))])
+        assert dec.source == Source.FALLBACK and feasible(dec.options, bits)
     assert len(client.calls) == 2  # then the breaker answered without calling
     assert backend.counters["breaker_open_skips"] == 2
     assert backend.counters["backend_errors"] == 2
@@ -295,7 +290,7 @@ def test_envs_in_the_same_state_are_asked_once():
     n = 64
     bits = np.array([WOOD_STONE] * 60 + [0] * 4)
     opts = np.tile([OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]], (n, 1))
-    trig = np.tile([SUCCESS, NONE], (n, 1))
+    trig = np.tile([Trigger.SUCCESS, Trigger.NONE], (n, 1))
     ans = cmd.answer(np.arange(n), np.arange(n), bits, opts, trig, np.zeros((n, 2), int))
     assert ans.n_states == 2 and len(client.calls) == 2
     assert (ans.options[:60] == OPT["CRAFT_PICKAXE"]).all() and (
@@ -312,11 +307,11 @@ def test_answer_parts_gives_cached_states_first_then_one_part_per_query():
     cmd = Commander(SPEC, backend)
     bits = np.array([0, WOOD_STONE, SPEC.bits(["wood", "stone", "pickaxe"]), WOOD_STONE])
     opts = np.tile([OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]], (4, 1))
-    trig = np.tile([SUCCESS, NONE], (4, 1))
+    trig = np.tile([Trigger.SUCCESS, Trigger.NONE], (4, 1))
     parts = cmd.answer_parts(np.arange(10, 14), np.arange(4), bits, opts, trig, None)
     first = next(parts)
     assert len(client.calls) == 1  # the cached part came before any new query
-    assert first.env_ids.tolist() == [11, 13] and set(first.sources) == {SOURCE_CACHE}
+    assert first.env_ids.tolist() == [11, 13] and set(first.sources) == {Source.CACHE}
     assert (first.options == [OPT["CRAFT_PICKAXE"], OPT["BUILD_BRIDGE"]]).all()
     rest = list(parts)
     assert [p.env_ids.tolist() for p in rest] == [[10], [12]] and len(client.calls) == 3

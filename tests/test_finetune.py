@@ -13,6 +13,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("trl")
 
+from dagcraft.contracts import Trigger  # noqa: E402
 from dagcraft.finetune import dataset as ds  # noqa: E402
 from dagcraft.finetune.config import ConfigError, config_from_text, load_config  # noqa: E402
 from dagcraft.services.commander import prompts  # noqa: E402
@@ -91,7 +92,7 @@ def test_soa_and_reflection_rates(spec, tmp_path):
         else:
             assert e.bits == e.source_bits
         if e.prior:
-            assert e.reflection_prompt and all(t == ds.STALE for t in e.triggers)
+            assert e.reflection_prompt and all(t == Trigger.STALE for t in e.triggers)
             assert e.messages[1]["content"].startswith("You previously chose ")
             assert '"reflection"' in e.messages[2]["content"]
 
@@ -303,7 +304,7 @@ def test_tiny_training_saves_an_adapter_the_backend_loads(tiny_run, spec):
     assert list((out / "tensorboard").glob("events.out.tfevents.*"))
     model, tok = hf.load_model(str(tiny_model_dir()), adapter=str(adapter))
     assert any(torch.count_nonzero(p) for n, p in model.named_parameters() if "lora_B" in n)
-    state = prompts.PromptState(spec.bits(["wood"]), (0, 1), (ds.SUCCESS, ds.NONE))
+    state = prompts.PromptState(spec.bits(["wood"]), (0, 1), (Trigger.SUCCESS, Trigger.NONE))
     msgs = prompts.messages(spec, state, reflection=True, stale_steps=150)
     text = hf.ConstrainedDecoder(model, tok).render(msgs, reply_segments(spec, reflection=False))
     reply = json.loads(text)
@@ -487,7 +488,7 @@ def test_cached_trainer_learns_and_saves_an_adapter_the_backend_loads(spec, tmp_
         with model.disable_adapter():
             base = float(model(input_ids=torch.tensor([ids]), labels=labels).loss)
     assert tuned < base - 0.2
-    state = prompts.PromptState(spec.bits(["wood"]), (0, 1), (ds.SUCCESS, ds.NONE))
+    state = prompts.PromptState(spec.bits(["wood"]), (0, 1), (Trigger.SUCCESS, Trigger.NONE))
     msgs = prompts.messages(spec, state, reflection=False, stale_steps=150)
     text = hf.ConstrainedDecoder(model, tok).render(msgs, reply_segments(spec, reflection=False))
     assert json.loads(text)["agent_0_option"] in {o.name for o in spec.options}

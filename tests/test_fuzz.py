@@ -38,9 +38,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dagcraft import codec
+from dagcraft.config import TrainConfig, config_from_text
 from dagcraft.proto import ALLOWED_DTYPES, pack_array, pb, unpack_array
 from dagcraft.services.commander.core import Commander, OracleBackend
-from dagcraft.services.learner.config import TrainConfig, config_from_text
 from dagcraft.services.sim.worker import SimWorker
 from dagcraft.world import default_world_path, load_world, parse_world_text
 from dagcraft.yamlpos import ConfigError

@@ -10,9 +10,10 @@ from pathlib import Path
 
 import pytest
 
+from dagcraft.config import CommanderConfig
+from dagcraft.contracts import Source, State, Trigger
 from dagcraft.finetune.tiny import build_tiny_model
 from dagcraft.services.commander import hf
-from dagcraft.services.commander.core import SOURCE_FALLBACK, State
 from dagcraft.services.commander.llm import (
     HFClient,
     LLMBackend,
@@ -21,8 +22,6 @@ from dagcraft.services.commander.llm import (
 )
 from dagcraft.services.commander.mixing import parse_weights_reply, situation_report
 from dagcraft.services.commander.replies import parse_assignment
-from dagcraft.services.learner.config import CommanderConfig
-from dagcraft.services.sim.options import NONE, STALE, SUCCESS
 from dagcraft.world import load_world
 
 SPEC = load_world()
@@ -30,15 +29,21 @@ OPT = SPEC.option_index
 NAMES = {o.name for o in SPEC.options}
 
 STATES = [
-    State(0, (OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]), (STALE, STALE)),
+    State(0, (OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]), (Trigger.STALE, Trigger.STALE)),
     State(
-        SPEC.bits(["wood", "stone"]), (OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]), (SUCCESS, NONE)
+        SPEC.bits(["wood", "stone"]),
+        (OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]),
+        (Trigger.SUCCESS, Trigger.NONE),
     ),
-    State(SPEC.bits(["wood", "stone", "pickaxe"]), (OPT["CRAFT_PICKAXE"],) * 2, (SUCCESS, SUCCESS)),
+    State(
+        SPEC.bits(["wood", "stone", "pickaxe"]),
+        (OPT["CRAFT_PICKAXE"],) * 2,
+        (Trigger.SUCCESS, Trigger.SUCCESS),
+    ),
     State(
         SPEC.bits(["wood", "stone", "pickaxe", "iron", "sword", "armor", "bridge"]),
         (OPT["CRAFT_ARMOR"],) * 2,
-        (SUCCESS, SUCCESS),
+        (Trigger.SUCCESS, Trigger.SUCCESS),
     ),
 ]
 
@@ -65,7 +70,7 @@ def test_every_tiny_model_reply_parses_as_json_with_allowed_names(tiny, reflecti
     for st, dec, rec in zip(STATES, decisions, records, strict=True):
         obj = json.loads(rec.raw_reply)  # constrained decoding: always valid JSON
         keys = ["dag_check", "agent_0_option", "agent_1_option"]
-        if reflection and st.triggers == (STALE, STALE):
+        if reflection and st.triggers == (Trigger.STALE, Trigger.STALE):
             keys = ["reflection", *keys]
         assert list(obj) == keys
         assert {obj["agent_0_option"], obj["agent_1_option"]} <= NAMES
@@ -78,7 +83,7 @@ def test_feasible_constraint_leaves_nothing_to_fall_back_on(tiny):
     client = HFClient(CommanderConfig(model=tiny, reasoning_tokens=0))
     backend = LLMBackend(SPEC, client, LLMSettings(constrain="feasible"))
     decisions = backend.decide(STATES)
-    assert all(d.source != SOURCE_FALLBACK for d in decisions)
+    assert all(d.source != Source.FALLBACK for d in decisions)
     assert backend.counters["parse_failures"] == 0
     for st, rec in zip(STATES, backend.drain_records(), strict=True):
         assert parse_assignment(rec.raw_reply, SPEC, st.bits)
@@ -128,7 +133,7 @@ def test_the_kept_adapter_decides_as_the_oracle():
     client = HFClient(CommanderConfig(adapter=str(adapter), reasoning_tokens=160))
     backend = LLMBackend(SPEC, client, LLMSettings(repair=False))
     wood = SPEC.bits(["wood"])
-    st = State(wood, (OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]), (SUCCESS, NONE))
+    st = State(wood, (OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]), (Trigger.SUCCESS, Trigger.NONE))
     (dec,) = backend.decide([st])
     (rec,) = backend.drain_records()
     check = json.loads(rec.raw_reply)["dag_check"]

@@ -15,15 +15,14 @@ import uvicorn
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
-from dagcraft.services.commander.core import SOURCE_FALLBACK, SOURCE_LLM, State
+from dagcraft.config import CommanderConfig
+from dagcraft.contracts import Source, State, Trigger
 from dagcraft.services.commander.llm import (
     LLMBackend,
     LLMSettings,
     OllamaClient,
     OpenAIClient,
 )
-from dagcraft.services.learner.config import CommanderConfig
-from dagcraft.services.sim.options import NONE, SUCCESS
 from dagcraft.world import load_world
 
 SPEC = load_world()
@@ -117,7 +116,7 @@ def fresh(server):
 
 
 def state(bits=WOOD_STONE) -> State:
-    return State(bits, (OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]), (SUCCESS, NONE))
+    return State(bits, (OPT["COLLECT_WOOD"], OPT["COLLECT_STONE"]), (Trigger.SUCCESS, Trigger.NONE))
 
 
 def ollama_backend(port: int, **settings) -> LLMBackend:
@@ -128,7 +127,7 @@ def ollama_backend(port: int, **settings) -> LLMBackend:
 def test_ollama_good_reply_with_schema_options_and_tags(fresh):
     backend = ollama_backend(fresh.port)
     (dec,) = backend.decide([state()])
-    assert dec.source == SOURCE_LLM and dec.options == (OPT["CRAFT_PICKAXE"],) * 2
+    assert dec.source == Source.LLM and dec.options == (OPT["CRAFT_PICKAXE"],) * 2
     assert dec.reasoning == "wood and stone are had"
     req = fresh.requests[0]
     assert req["model"] == "qwen2.5:7b" and req["stream"] is False
@@ -152,7 +151,7 @@ def test_ollama_bad_reply_is_repaired(fresh, first):
     fresh.script = [first, good()]
     backend = ollama_backend(fresh.port)
     (dec,) = backend.decide([state()])
-    assert dec.source == SOURCE_LLM and backend.counters["repaired"] == 1
+    assert dec.source == Source.LLM and backend.counters["repaired"] == 1
     assert "invalid" in fresh.requests[1]["messages"][-1]["content"]
 
 
@@ -162,7 +161,7 @@ def test_ollama_slow_reply_times_out_and_falls_back(fresh):
     t0 = time.monotonic()
     (dec,) = backend.decide([state()])
     assert time.monotonic() - t0 < 2.5  # the timeout, not the server, ended the wait
-    assert dec.source == SOURCE_FALLBACK and backend.counters["backend_errors"] == 1
+    assert dec.source == Source.FALLBACK and backend.counters["backend_errors"] == 1
     assert "Timeout" in backend.drain_records()[-1].error
 
 
@@ -171,7 +170,7 @@ def test_ollama_500_counts_toward_the_breaker(fresh):
     backend = ollama_backend(fresh.port, breaker_failures=2, breaker_cooldown_s=60)
     for bits in (WOOD_STONE, 0, 1):
         (dec,) = backend.decide([state(bits)])
-        assert dec.source == SOURCE_FALLBACK
+        assert dec.source == Source.FALLBACK
     assert len(fresh.requests) == 2 and backend.breaker.state == "open"
     assert "HTTP 500" in backend.drain_records()[0].error
 
@@ -182,7 +181,7 @@ def test_ollama_connection_refused_falls_back():
         port = s.getsockname()[1]  # closed again: nothing listens there
     backend = ollama_backend(port)
     (dec,) = backend.decide([state()])
-    assert dec.source == SOURCE_FALLBACK
+    assert dec.source == Source.FALLBACK
     assert "unreachable" in backend.drain_records()[-1].error
 
 
@@ -194,7 +193,7 @@ def test_breaker_closes_again_when_the_server_recovers(fresh):
     assert backend.breaker.state == "open"
     time.sleep(0.25)
     (dec,) = backend.decide([state()])
-    assert dec.source == SOURCE_LLM and backend.breaker.state == "closed"
+    assert dec.source == Source.LLM and backend.breaker.state == "closed"
 
 
 def test_openai_compatible_endpoint_sends_the_key_but_never_records_it(fresh, monkeypatch):
@@ -203,9 +202,9 @@ def test_openai_compatible_endpoint_sends_the_key_but_never_records_it(fresh, mo
                                          api_key_env="DAGCRAFT_TEST_KEY", model="gemini-2.0-flash"))  # fmt: skip
     fresh.script = ["500", good()]
     backend = LLMBackend(SPEC, client, LLMSettings(timeout_s=2.0))
-    assert backend.decide([state()])[0].source == SOURCE_FALLBACK
+    assert backend.decide([state()])[0].source == Source.FALLBACK
     (dec,) = backend.decide([state()])
-    assert dec.source == SOURCE_LLM
+    assert dec.source == Source.LLM
     assert fresh.headers[-1]["authorization"] == f"Bearer {SECRET}"
     body = fresh.requests[-1]
     assert body["model"] == "gemini-2.0-flash"

@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from dagcraft.rollout import Rollout, obs_from_state
+from dagcraft.config import HRLConfig, PPOConfig, TrainConfig
+from dagcraft.layout import N_ACTIONS, obs_from_state
+from dagcraft.rollout import Rollout
 from dagcraft.services.commander.core import Commander, OracleBackend
-from dagcraft.services.learner.config import HRLConfig, PPOConfig, TrainConfig
 from dagcraft.services.learner.mappo import MAPPOLearner
-from dagcraft.services.sim.core import N_ACTIONS, CraftSim
+from dagcraft.services.sim.core import CraftSim
 from dagcraft.services.sim.worker import SimWorker
 from dagcraft.world import load_world
 

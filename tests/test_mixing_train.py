@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dagcraft.services.learner.config import load_config
+from dagcraft.config import load_config
 from dagcraft.services.sim.planner import GoalPlanner
 from dagcraft.train import build_trainer
 from dagcraft.world import load_world

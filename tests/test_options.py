@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dagcraft.contracts import Trigger
 from dagcraft.services.sim.core import N_ACTIONS, CraftSim
-from dagcraft.services.sim.options import NONE, STALE, SUCCESS, OptionController
+from dagcraft.services.sim.options import OptionController
 from dagcraft.world import load_world
 
 SPEC = load_world()
@@ -51,13 +52,13 @@ def test_success_latches_a_trigger_and_requests():
     req = s.step(success=[(1, 0)])
     assert req is not None and len(req) == 1
     assert req.env_ids.tolist() == [1]
-    assert req.triggers.tolist() == [[SUCCESS, NONE]]
+    assert req.triggers.tolist() == [[Trigger.SUCCESS, Trigger.NONE]]
     assert req.bits.tolist() == [SPEC.bits(["wood"])]
     assert req.options.tolist() == [[WOOD, STONE]]
     assert req.ages.tolist() == [[2, 2]]
     assert req.request_ids[0] >= 1
     assert s.ctl.pending.tolist() == [False, True, False]
-    assert s.ctl.trigger[1].tolist() == [SUCCESS, NONE]  # latched until answered
+    assert s.ctl.trigger[1].tolist() == [Trigger.SUCCESS, Trigger.NONE]  # latched until answered
     assert s.ctl.counters["successes"] == 1 and s.ctl.counters["queries"] == 1
     # the request holds copies: later writes do not change it
     s.options[1] = IDLE
@@ -89,7 +90,7 @@ def test_staleness_after_exactly_stale_steps(stale_steps):
     first_step, req = hits[0]
     assert first_step == stale_steps
     assert req.env_ids.tolist() == [0, 1, 2]
-    assert (req.triggers == STALE).all()
+    assert (req.triggers == Trigger.STALE).all()
     assert (req.ages == stale_steps).all()
     assert s.ctl.counters["stale"] == 3 * SPEC.n_agents
     assert len(hits) == 1  # pending afterwards: no second query
@@ -100,8 +101,8 @@ def test_idle_is_never_stale():
     s = Script(options=(IDLE, STONE), stale_steps=4, cooldown=0)
     (k, req), *_ = s.run(4)
     assert k == 4
-    assert req.triggers[:, 0].tolist() == [NONE] * 3  # the idle agent
-    assert req.triggers[:, 1].tolist() == [STALE] * 3
+    assert req.triggers[:, 0].tolist() == [Trigger.NONE] * 3  # the idle agent
+    assert req.triggers[:, 1].tolist() == [Trigger.STALE] * 3
 
     s = Script(options=(IDLE, IDLE), stale_steps=4, cooldown=0)
     assert s.run(200) == []
@@ -123,12 +124,12 @@ def test_cooldown_delays_a_query_but_does_not_lose_it():
     assert s.ctl.cooldown.tolist() == [cooldown, 0]
     # a new success on the first step of the cooldown ...
     assert s.step(success=[(0, 1)]) is None
-    assert s.ctl.trigger[0].tolist() == [NONE, SUCCESS]  # ... is latched ...
+    assert s.ctl.trigger[0].tolist() == [Trigger.NONE, Trigger.SUCCESS]  # ... is latched ...
     for _ in range(cooldown - 2):
         assert s.step() is None  # ... not asked during the cooldown ...
     req = s.step()
     assert req is not None and req.env_ids.tolist() == [0]  # ... and asked when it elapses
-    assert req.triggers.tolist() == [[NONE, SUCCESS]]
+    assert req.triggers.tolist() == [[Trigger.NONE, Trigger.SUCCESS]]
     assert req.options.tolist() == [[PICKAXE, PICKAXE]]
     assert req.ages.tolist() == [[cooldown, cooldown]]
 
@@ -146,7 +147,7 @@ def test_stale_during_cooldown_waits_for_it():
     answer_all(s, req)
     hits = s.run(10)
     assert [k for k, _ in hits] == [8]  # stale at 3, asked when the cooldown ends at 8
-    assert (hits[0][1].triggers == STALE).all()
+    assert (hits[0][1].triggers == Trigger.STALE).all()
 
 
 def test_pending_envs_do_not_query_again():
@@ -176,7 +177,7 @@ def test_apply_ignores_superseded_and_repeated_answers():
     assert s.ctl.counters["ignored_answers"] == 1
     assert s.options.tolist() == [[WOOD, STONE], [IDLE, IDLE]]
     assert s.ctl.pending.tolist() == [True, False]
-    assert s.ctl.trigger[0].tolist() == [SUCCESS, NONE]  # still awaiting its answer
+    assert s.ctl.trigger[0].tolist() == [Trigger.SUCCESS, Trigger.NONE]  # still awaiting its answer
     assert s.ctl.cooldown.tolist() == [0, 3]
     # answering env 1 again with the same id: it is no longer pending
     assert s.ctl.apply(req.env_ids[1:], rid[1:], np.array([[WOOD, WOOD]])) == 0
@@ -203,7 +204,7 @@ def test_minus_one_keeps_the_agents_option():
     assert answer_all(s, req, [[-1, PICKAXE]]) == 1
     assert s.options.tolist() == [[WOOD, PICKAXE], [WOOD, STONE]]
     assert s.ctl.age.tolist() == [[0, 0], [4, 4]]  # the answered env starts its options afresh
-    assert (s.ctl.trigger[0] == NONE).all()
+    assert (s.ctl.trigger[0] == Trigger.NONE).all()
     assert not s.ctl.pending[0]
 
 
@@ -227,7 +228,7 @@ def test_reset_envs_restores_the_initial_options():
     s.ctl.reset_envs(np.array([1, 2]))
     init = list(SPEC.initial_option_indices)
     assert s.options[1:].tolist() == [init, init]
-    assert (s.ctl.age[1:] == 0).all() and (s.ctl.trigger[1:] == NONE).all()
+    assert (s.ctl.age[1:] == 0).all() and (s.ctl.trigger[1:] == Trigger.NONE).all()
     assert not s.ctl.pending[1:].any() and (s.ctl.cooldown[1:] == 0).all()
     assert (s.ctl.request_id[1:] == 0).all()
     assert s.ctl.pending[0] and (s.ctl.age[0] == 4).all()  # env 0 untouched (stale at 2)
@@ -254,7 +255,7 @@ def test_progress_staleness_waits_while_the_potential_improves():
     for k in range(1, window):
         assert s.step(phi=phi) is None, k
     req = s.step(phi=phi)
-    assert req is not None and (req.triggers == STALE).all()
+    assert req is not None and (req.triggers == Trigger.STALE).all()
 
 
 def test_progress_staleness_needs_stale_steps_too():
@@ -287,7 +288,7 @@ def test_progress_staleness_is_per_agent():
         phi[0, 0] += 1.0  # agent 0 walks toward its target, agent 1 stands still
         req = req or s.step(phi=phi)
     assert req is not None
-    assert req.triggers.tolist() == [[NONE, STALE]]
+    assert req.triggers.tolist() == [[Trigger.NONE, Trigger.STALE]]
 
 
 def test_fixed_staleness_ignores_progress():

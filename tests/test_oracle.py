@@ -6,15 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dagcraft.services.commander.core import (
-    SOURCE_LLM,
-    SOURCE_ORACLE,
-    Commander,
-    FakeBackend,
-    OracleBackend,
-    State,
-    make_backend,
-)
+from dagcraft.contracts import Source, State
+from dagcraft.services.commander.core import Commander, FakeBackend, OracleBackend, make_backend
 from dagcraft.services.commander.oracle import OraclePlanner, oracle_plan
 from dagcraft.world import ConfigError, WorldSpec, load_world, parse_world_text
 
@@ -236,7 +229,7 @@ def test_commander_asks_once_per_distinct_state():
     assert ans.options.tolist() == [list(answers[i]) for i in which]
     assert ans.env_ids.tolist() == env_ids.tolist()
     assert ans.request_ids.tolist() == rids.tolist()
-    assert (ans.sources == SOURCE_LLM).all()
+    assert (ans.sources == Source.LLM).all()
     assert cmd.counters == {"requests": 10, "states": 3}
 
 
@@ -270,7 +263,7 @@ def test_oracle_backend_keys_on_inventory_only():
     ans = cmd.answer(*batch(states, which))
     assert ans.n_states == 2
     assert ans.options.tolist() == [list(oracle_plan(SPEC, states[i][0])) for i in which]
-    assert (ans.sources == SOURCE_ORACLE).all()
+    assert (ans.sources == Source.ORACLE).all()
 
 
 def test_make_backend_rejects_unknown_names():

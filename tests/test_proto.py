@@ -14,6 +14,7 @@ import pytest
 from google.protobuf import descriptor_pb2
 from google.protobuf.message import Message
 
+from dagcraft.contracts import Source, Trigger
 from dagcraft.proto import (
     ALLOWED_DTYPES,
     MESSAGE_TYPES,
@@ -523,3 +524,17 @@ def test_generated_code_is_up_to_date() -> None:
         timeout=120,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("py_enum", "pb_enum", "prefix"),
+    [(Trigger, pb.Trigger, "TRIGGER_"), (Source, pb.Source, "SOURCE_")],
+)
+def test_contract_enums_are_the_schemas_enums(py_enum, pb_enum, prefix):
+    """The cores' one Python definition of each enum names the schema's values, value for value
+    (the schema's zero value is spelled UNSPECIFIED; Trigger calls it NONE)."""
+    schema = {v.name.removeprefix(prefix): v.number for v in pb_enum.DESCRIPTOR.values}
+    ours = {m.name: m.value for m in py_enum}
+    if "NONE" in ours:
+        ours["UNSPECIFIED"] = ours.pop("NONE")
+    assert ours == schema

@@ -32,9 +32,10 @@ from procs import reap
 from dagcraft import codec, launch, topics
 from dagcraft.bus import Bus, Router, wait_for
 from dagcraft.cli import main as cli_main
+from dagcraft.contracts import Source
 from dagcraft.proto import MESSAGE_TYPES, pb
 from dagcraft.service import ServiceConfig
-from dagcraft.services.commander.core import SOURCE_LLM, FakeBackend
+from dagcraft.services.commander.core import FakeBackend
 from dagcraft.services.commander.oracle import OraclePlanner
 from dagcraft.services.monitor.recorder import decode, info, read_messages
 from dagcraft.world import load_world
@@ -222,7 +223,7 @@ def test_in_process_run_with_a_fake_commander(fake_run: FakeRun, spec) -> None:
     planner = OraclePlanner(spec)
     n_items, a = len(spec.items), spec.n_agents
     for asg in rec.msgs(topics.ASSIGNMENT):
-        assert asg.reasoning == "fake" and set(asg.sources) == {SOURCE_LLM}
+        assert asg.reasoning == "fake" and set(asg.sources) == {Source.LLM}
         states = set()
         for j, rid in enumerate(asg.request_ids):
             rep = reports[rid]  # every assignment answers a recorded report

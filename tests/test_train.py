@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from dagcraft.services.learner.config import ConfigError, TrainConfig, load_config
+from dagcraft.config import ConfigError, TrainConfig, load_config
 from dagcraft.train import evaluate, train
 from dagcraft.world import default_world_path
 

@@ -220,7 +220,7 @@ def _service_config_file(pki: Path, router: str, tmp: Path, user: str, password:
 
 def _inventory_report(run_id: str) -> pb.InventoryReport:
     """Two envs just reset (empty inventories): every agent asks for an option."""
-    from dagcraft.services.learner.config import load_config
+    from dagcraft.config import load_config
     from dagcraft.world import load_world
 
     spec = load_world(load_config(str(ROOT / "configs" / "hrl_oracle.yaml")).world)

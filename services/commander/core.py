@@ -8,33 +8,13 @@ decision. Plain Python: the commander service (and the in-process trainer) call 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
+from dagcraft.contracts import Answer, Decision, Source, State
 from dagcraft.services.commander.oracle import OraclePlanner
 from dagcraft.world import WorldSpec
-
-# Sources (the values of dagcraft.v1.Source).
-SOURCE_ORACLE, SOURCE_LLM, SOURCE_CACHE, SOURCE_FALLBACK = 1, 2, 3, 4
-
-
-@dataclass(frozen=True)
-class State:
-    """What a decision depends on: one distinct state of a request batch."""
-
-    bits: int
-    options: tuple[int, ...]
-    triggers: tuple[int, ...]
-    ages: tuple[int, ...] = field(compare=False, hash=False, default=())
-
-
-@dataclass
-class Decision:
-    options: tuple[int, ...]
-    source: int
-    reasoning: str = ""
 
 
 class Backend(Protocol):
@@ -52,7 +32,7 @@ class OracleBackend:
 
     def decide(self, states: list[State]) -> list[Decision]:
         plans = self.planner.plan(np.array([s.bits for s in states], np.intp))
-        return [Decision(tuple(int(o) for o in p), SOURCE_ORACLE) for p in plans]
+        return [Decision(tuple(int(o) for o in p), Source.ORACLE) for p in plans]
 
 
 class FakeBackend:
@@ -71,18 +51,9 @@ class FakeBackend:
         for s in states:
             opts = self.script(s) if callable(self.script) else self.script
             out.append(
-                Decision(tuple(opts) if opts is not None else s.options, SOURCE_LLM, "scripted")
+                Decision(tuple(opts) if opts is not None else s.options, Source.LLM, "scripted")
             )
         return out
-
-
-@dataclass
-class Answer:
-    env_ids: np.ndarray
-    request_ids: np.ndarray
-    options: np.ndarray  # (k, A)
-    sources: np.ndarray  # (k,)
-    n_states: int  # distinct states asked
 
 
 class Commander:
@@ -159,8 +130,8 @@ def make_backend(name: str, spec: WorldSpec, cfg=None) -> Backend:
     if name == "fake":
         return FakeBackend(spec)
     if name in ("hf", "ollama", "openai"):
+        from dagcraft.config import TrainConfig
         from dagcraft.services.commander import llm
-        from dagcraft.services.learner.config import TrainConfig
 
         cfg = cfg or TrainConfig()
         client = llm.client_from_config(dataclasses.replace(cfg.commander, backend=name))

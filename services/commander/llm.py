@@ -35,17 +35,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
+from dagcraft.config import CommanderConfig
+from dagcraft.contracts import Decision, QueryRecord, Source, State
 from dagcraft.services.commander import prompts
-from dagcraft.services.commander.core import (
-    SOURCE_CACHE,
-    SOURCE_FALLBACK,
-    SOURCE_LLM,
-    Decision,
-    State,
-)
 from dagcraft.services.commander.oracle import oracle_plan
 from dagcraft.services.commander.replies import ParsedReply, ReplyError, parse_assignment
-from dagcraft.services.learner.config import CommanderConfig
 from dagcraft.world import WorldSpec
 
 log = logging.getLogger("dagcraft.commander.llm")
@@ -242,25 +236,6 @@ class CircuitBreaker:
 
 
 @dataclass
-class QueryRecord:
-    """One entry of the commander's query log (a CommanderQueryLog message)."""
-
-    kind: str  # "assignment" | "repair" | "weights"
-    backend: str
-    model: str
-    prompt: str
-    raw_reply: str = ""
-    parsed_json: str = ""
-    latency_s: float = 0.0
-    cache_hit: bool = False
-    error: str = ""
-    attempt: int = 1
-    fallback: bool = False
-    repaired: bool = False
-    reasoning: str = ""
-
-
-@dataclass
 class _Outcome:
     parsed: ParsedReply | None
     records: list[QueryRecord] = field(default_factory=list)
@@ -337,7 +312,7 @@ class LLMBackend:
                                  reasoning=hit.get("reasoning", ""), fallback=fell_back,
                                  parsed_json=json.dumps(hit["options"])))  # fmt: skip
         # a cached fallback is still a fallback (the report counts those)
-        source = SOURCE_FALLBACK if fell_back else SOURCE_CACHE
+        source = Source.FALLBACK if fell_back else Source.CACHE
         return Decision(opts, source, hit.get("reasoning", ""))
 
     def _decide_one(self, st: State) -> Decision:
@@ -366,7 +341,7 @@ class LLMBackend:
             return dec
         names = [self.spec.options[o].name for o in out.parsed.options]
         self.cache.put(key, {"options": names, "reasoning": out.parsed.reasoning})
-        return Decision(out.parsed.options, SOURCE_LLM, out.parsed.reasoning)
+        return Decision(out.parsed.options, Source.LLM, out.parsed.reasoning)
 
     def _ask(self, msgs: list[dict], ps: prompts.PromptState, reflect: bool) -> _Outcome:
         fmt = assignment_format(
@@ -433,7 +408,7 @@ class LLMBackend:
             self._record(QueryRecord("assignment", self.name, self.client.model,
                                      msgs[-1]["content"], error=reason, fallback=True))  # fmt: skip
         log_once(f"fallback: {reason[:80]}")
-        return Decision(opts, SOURCE_FALLBACK, f"fallback ({self.s.fallback}): {reason}")
+        return Decision(opts, Source.FALLBACK, f"fallback ({self.s.fallback}): {reason}")
 
     def _record(self, rec: QueryRecord) -> None:
         self.records.append(rec)

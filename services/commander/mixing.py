@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from dagcraft.config import MixingConfig
 from dagcraft.world import WorldSpec
 
 __all__ = [
@@ -79,102 +80,6 @@ INSTRUCTION = (
     "processed via a temperature-scaled softmax function and scaled to maintain a constant total "
     "reward budget. Focus on the RELATIVE MAGNITUDE and PRIORITY RANKING of subtasks."
 )
-
-
-# =============================================================================================
-# Configuration (thesis Table 3)
-# =============================================================================================
-
-
-@dataclass(frozen=True)
-class MixingConfig:
-    """Mixing Board settings; the defaults are the thesis's Table 3 values."""
-
-    tau: float = 0.5
-    """Softmax temperature tau of eq. 20 (< 1 sharpens the commander's priorities)."""
-    budget: float | None = None
-    """Budget K the weights sum to; None = the number of targets of the world (7 by default)."""
-    ema: bool = True
-    """Blend new weights into the active ones by an EMA (eq. 21); False applies them at once."""
-    ema_alpha: float = 0.2
-    """EMA coefficient alpha of eq. 21 (weight of the new vector)."""
-    logit_clip: float = 3.0
-    """w_max: each logit is clipped to [-logit_clip, logit_clip]."""
-    logit_sum_clip: float = 15.0
-    """W_bound: the clipped logits' sum may not exceed this (positive part scaled down)."""
-    plateau_window: int = 10
-    """W: the plateau gate compares the mean of rho over the last W updates with the W before."""
-    plateau_eps: float = 0.02
-    """epsilon of eq. 18: the gate opens when |mean recent - mean older| < epsilon."""
-    stuck_low: float = 0.05
-    """Failsafe gate: a subtask whose completion stays above this ..."""
-    stuck_high: float = 0.95
-    """... and below this, changing by at most plateau_eps over 2W updates, opens the gate.
-    Every subtask at or above it over the last W updates (all mastered) keeps both gates shut."""
-    z_sigma: float = 1.5
-    """sigma_base of eq. 19: z must exceed z_sigma / max(eta, 0.1)."""
-    z_window: int = 100
-    """Updates of TD-error variance history the z-score's mean and std are taken over."""
-    min_history: int = 20
-    """Updates of history (TD variance and rho) needed before the trigger may fire."""
-    cooldown: int = 25
-    """Updates after a fire during which the trigger stays closed."""
-    eta_decay: float = 0.995
-    """The sensitivity eta is multiplied by this after each fire (raising the threshold)."""
-    rollback: bool = False
-    """Enable the auto-rollback of 5.5.2 (the thesis ran with it off)."""
-    rollback_window: int = 25
-    """Updates averaged before (pre) and after (post) an intervention for the rollback test."""
-    rollback_drop: float = 0.20
-    """Relative drop of the mean env reward (eq. 22) that triggers a rollback."""
-    guardrail_threshold: float = 0.01
-    """A prerequisite subtask counts as reached when its completion rate is at least this."""
-    lambda_init: float = 1.0
-    """lambda_t of eq. 25 before the decay starts."""
-    lambda_final: float = 0.01
-    """lambda_t at the end of the decay (and after)."""
-    lambda_decay_updates: int = 500
-    """Updates over which lambda_t falls linearly from lambda_init to lambda_final."""
-    lambda_trigger_subtask: str | None = "bridge"
-    """The decay starts when this subtask's completion first reaches lambda_trigger_rate."""
-    lambda_trigger_rate: float = 0.4
-    """Completion rate of lambda_trigger_subtask that starts the decay."""
-    memory_size: int = 3
-    """Past interventions shown in the situation report's episodic memory."""
-    max_retries: int = 3
-    """Retries of a failed backend call (so at most max_retries + 1 attempts)."""
-    backoff_base_s: float = 1.0
-    """Retry k (0-based) waits 2**k * backoff_base_s seconds."""
-    pbrs_scale: float = 0.05
-    """lambda_scale of eq. 24: the PBRS volume knob (Table 3)."""
-
-    def __post_init__(self) -> None:
-        checks = [
-            (self.tau > 0, "tau must be > 0"),
-            (self.budget is None or self.budget > 0, "budget must be > 0 (or None)"),
-            (0 < self.ema_alpha <= 1, "ema_alpha must be in (0, 1]"),
-            (self.logit_clip > 0, "logit_clip must be > 0"),
-            (self.logit_sum_clip > 0, "logit_sum_clip must be > 0"),
-            (self.plateau_window >= 1, "plateau_window must be >= 1"),
-            (self.plateau_eps >= 0, "plateau_eps must be >= 0"),
-            (self.z_window >= 2, "z_window must be >= 2"),
-            (self.min_history >= 2, "min_history must be >= 2"),
-            (self.cooldown >= 0, "cooldown must be >= 0"),
-            (0 < self.eta_decay <= 1, "eta_decay must be in (0, 1]"),
-            (self.rollback_window >= 1, "rollback_window must be >= 1"),
-            (self.rollback_drop >= 0, "rollback_drop must be >= 0"),
-            (self.lambda_decay_updates >= 0, "lambda_decay_updates must be >= 0"),
-            (self.memory_size >= 0, "memory_size must be >= 0"),
-            (self.max_retries >= 0, "max_retries must be >= 0"),
-            (self.backoff_base_s >= 0, "backoff_base_s must be >= 0"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise ValueError(f"MixingConfig: {message}")
-
-    def budget_for(self, spec: WorldSpec) -> float:
-        """The budget K for ``spec``: ``budget``, or the number of targets when None."""
-        return float(self.budget) if self.budget is not None else float(len(spec.targets))
 
 
 # =============================================================================================

@@ -20,7 +20,7 @@ import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-from dagcraft.services.sim.options import STALE, SUCCESS
+from dagcraft.contracts import Trigger
 from dagcraft.world import WorldSpec
 
 # The reply's keys (6.3.2 / 6.7.2): "reflection" only in the reflection variant.
@@ -42,7 +42,7 @@ class PromptState:
     @property
     def stale(self) -> bool:
         """A staleness trigger with no success beside it: the reflection case of 6.7.2."""
-        return STALE in self.triggers and SUCCESS not in self.triggers
+        return Trigger.STALE in self.triggers and Trigger.SUCCESS not in self.triggers
 
 
 def dag_lines(spec: WorldSpec, display_names: Mapping[str, str] | None = None) -> list[str]:
@@ -79,9 +79,9 @@ def system_prompt(spec: WorldSpec, display_names: Mapping[str, str] | None = Non
 
 def _status(spec: WorldSpec, option: int, trigger: int) -> str:
     name = spec.options[option].name
-    if trigger == SUCCESS:
+    if trigger == Trigger.SUCCESS:
         return f"finished {name} (awaiting a new order)"
-    if trigger == STALE:
+    if trigger == Trigger.STALE:
         return f"still on {name}, no success yet (stale)"
     return f"working on {name}"
 

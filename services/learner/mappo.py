@@ -16,11 +16,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from dagcraft.rollout import Rollout, obs_from_state
-from dagcraft.services.learner.config import PPOConfig
+from dagcraft.config import PPOConfig
+from dagcraft.layout import N_ACTIONS, obs_from_state
+from dagcraft.nets import Actor, Critic
+from dagcraft.rollout import Rollout
 from dagcraft.services.learner.gae import gae
-from dagcraft.services.learner.networks import Actor, Critic
-from dagcraft.services.sim.core import N_ACTIONS
 from dagcraft.world import WorldSpec
 
 # oneDNN and PyTorch's ideep layer keep one cached kernel per matmul shape (1,024 entries each by

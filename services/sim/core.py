@@ -28,76 +28,23 @@ Rules (thesis chapter 4 and 6.4; choices where the thesis is silent are in docs/
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 
+from dagcraft.layout import (  # noqa: F401  (action ids are part of the sim's API)
+    DOWN,
+    INTERACT,
+    LEFT,
+    N_ACTIONS,
+    OBS_MODES,
+    RIGHT,
+    UP,
+    write_obs,
+    write_state,
+)
 from dagcraft.world import ENEMY_TARGET, WorldSpec
 
-# Action ids.
-UP, DOWN, LEFT, RIGHT, INTERACT = range(5)
-N_ACTIONS = 5
 _DX = np.array([0, 0, -1, 1, 0], dtype=np.intp)
 _DY = np.array([-1, 1, 0, 0, 0], dtype=np.intp)
-
-OBS_MODES = ("hrl", "mixing")
-
-
-def goal_codes(n_targets: int) -> np.ndarray:
-    """The Mixing Board's 3-dim goal embedding, indexed by goal + 1: the binary code of
-    (target index + 1), so it names which goal is active, never where it is; row 0 (all zeros)
-    is "no active goal". Worlds with more than 7 targets spread codes over [0, 1] instead."""
-    n_codes = n_targets + 1
-    codes = (np.arange(n_codes)[:, None] >> np.arange(3)) & 1
-    if n_codes > 8:
-        codes = np.stack([np.arange(n_codes) / (n_codes - 1)] * 3, axis=1)
-    return codes.astype(np.float32)
-
-
-def write_state(spec: WorldSpec, out, x, y, hp, ex, ey, ehp, bits, t) -> np.ndarray:
-    """The global state (the critic's input, before options) into ``out`` (..., state_dim):
-    [x_i, y_i for each agent | hp_i / agent_hp | enemy x, y, hp / enemy hp | inventory slots |
-    t / episode_length]. Works on any leading shape: (N,) in the sim, (T+1, N) in the learner."""
-    f32 = np.float32
-    a, slots = spec.n_agents, spec.inventory_slots
-    sx = f32(1.0 / (spec.width - 1)) if spec.normalize_positions else f32(1.0)
-    sy = f32(1.0 / (spec.height - 1)) if spec.normalize_positions else f32(1.0)
-    out[..., 0 : 2 * a : 2] = x.astype(f32) * sx
-    out[..., 1 : 2 * a : 2] = y.astype(f32) * sy
-    out[..., 2 * a : 3 * a] = hp.astype(f32) * f32(1.0 / spec.agent_hp)
-    o = 3 * a
-    e_scale = f32(1.0 / spec.enemy.hp) if spec.enemy is not None else f32(0.0)
-    out[..., o] = ex.astype(f32) * sx
-    out[..., o + 1] = ey.astype(f32) * sy
-    out[..., o + 2] = ehp.astype(f32) * e_scale
-    out[..., o + 3 : o + 3 + slots] = spec.inventory_table[bits.astype(np.intp)]
-    out[..., -1] = t.astype(f32) * f32(1.0 / spec.episode_length)
-    return out
-
-
-def write_obs(spec: WorldSpec, out, state, per_agent, mode: str) -> np.ndarray:
-    """Local observations (..., A, obs_dim) from the global state and, per agent, the option
-    index (``mode="hrl"``) or goal + 1 (``"mixing"``, 0 = no goal). The one definition of the
-    observation layout: the sim and the learner both build observations with it."""
-    a, slots = spec.n_agents, spec.inventory_slots
-    o = 3 * a
-    out[..., 0] = state[..., 0 : 2 * a : 2]
-    out[..., 1] = state[..., 1 : 2 * a : 2]
-    if mode == "hrl":
-        out[..., 2:5] = state[..., None, o : o + 3]
-        out[..., 5 : 5 + slots] = state[..., None, o + 3 : o + 3 + slots]
-        out[..., 5 + slots :] = _eye(len(spec.options))[per_agent]
-    elif mode == "mixing":
-        out[..., 2:5] = goal_codes(len(spec.targets))[per_agent]
-        out[..., 5 : 5 + slots] = state[..., None, o + 3 : o + 3 + slots]
-    else:
-        raise ValueError(f"unknown obs mode {mode!r}")
-    return out
-
-
-@functools.cache
-def _eye(n: int) -> np.ndarray:
-    return np.eye(n, dtype=np.float32)
 
 
 class CraftSim:

@@ -18,29 +18,10 @@ answer to a superseded request is ignored.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from dagcraft.contracts import Requests, Trigger
 from dagcraft.world import WorldSpec
-
-# Trigger codes (the values of dagcraft.v1.Trigger).
-NONE, SUCCESS, STALE, RESET = 0, 1, 2, 3
-
-
-@dataclass
-class Requests:
-    """Envs that need new options now (arrays aligned on env)."""
-
-    env_ids: np.ndarray  # (k,)
-    request_ids: np.ndarray  # (k,) uint64
-    bits: np.ndarray  # (k,) inventory bit sets
-    options: np.ndarray  # (k, A) current options
-    ages: np.ndarray  # (k, A)
-    triggers: np.ndarray  # (k, A) NONE/SUCCESS/STALE
-
-    def __len__(self) -> int:
-        return len(self.env_ids)
 
 
 class OptionController:
@@ -81,7 +62,7 @@ class OptionController:
         self.age[ids] = 0
         self.cooldown[ids] = 0
         self.pending[ids] = False
-        self.trigger[ids] = NONE
+        self.trigger[ids] = Trigger.NONE
         self.request_id[ids] = 0
         self.best_phi[ids] = -np.inf
         self.since_best[ids] = 0
@@ -113,17 +94,21 @@ class OptionController:
             self.since_best += stepped[:, None]
             self.since_best[better] = 0
         if success.any():
-            self.trigger[success] = SUCCESS
+            self.trigger[success] = Trigger.SUCCESS
             self.counters["successes"] += int(success.sum())
-        stale = (self.age >= self.stale_steps) & ~self._idle[self.options] & (self.trigger == NONE)
+        stale = (
+            (self.age >= self.stale_steps)
+            & ~self._idle[self.options]
+            & (self.trigger == Trigger.NONE)
+        )
         if self.staleness == "progress":
             stale &= self.since_best >= self.progress_window
         if stale.any():
-            self.trigger[stale] = STALE
+            self.trigger[stale] = Trigger.STALE
             self.counters["stale"] += int(stale.sum())
         if len(done_ids):
             self.reset_envs(done_ids)
-        ready = (self.trigger != NONE).any(axis=1) & ~self.pending & (self.cooldown == 0)
+        ready = (self.trigger != Trigger.NONE).any(axis=1) & ~self.pending & (self.cooldown == 0)
         if not ready.any():
             return None
         ids = np.flatnonzero(ready)
@@ -149,7 +134,7 @@ class OptionController:
         ids, opts = env_ids[current], options[current]
         self.options[ids] = np.where(opts >= 0, opts, self.options[ids])
         self.age[ids] = 0
-        self.trigger[ids] = NONE
+        self.trigger[ids] = Trigger.NONE
         self.pending[ids] = False
         self.cooldown[ids] = self.cooldown_steps
         self.best_phi[ids] = -np.inf

@@ -13,9 +13,9 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from dagcraft.config import TrainConfig
+from dagcraft.nets import Actor, sample
 from dagcraft.rollout import Rollout
-from dagcraft.services.learner.config import TrainConfig
-from dagcraft.services.learner.networks import Actor, sample
 from dagcraft.services.sim.core import N_ACTIONS, CraftSim
 from dagcraft.services.sim.options import OptionController, Requests
 from dagcraft.services.sim.planner import GoalPlanner
