@@ -133,9 +133,8 @@ def bench_train(
     }
     if trainer.commander is not None:
         out["commander_states_asked"] = trainer.commander.counters["states"]
-        llm = getattr(trainer.commander.backend, "counters", None)
-        if llm is not None:  # an LLM: backend calls, cache hits, fallbacks (training only)
-            out["llm"] = dict(llm)
+        if trainer.commander.backend.counters:  # an LLM: calls, cache hits, fallbacks
+            out["llm"] = dict(trainer.commander.backend.counters)
     if eval_episodes:
         t0 = time.perf_counter()
         ev = evaluate(trainer, episodes=eval_episodes)

@@ -111,24 +111,22 @@ def bench_commander(
         n = len(b["bits"])
         cmd.answer(np.arange(n), np.arange(n), b["bits"], b["options"], b["triggers"])
         answered += n
-        for rec in getattr(backend, "drain_records", list)():
+        for rec in backend.drain_records():
             if not rec.cache_hit and (rec.raw_reply or rec.error.startswith("backend")):
                 latencies.append(rec.latency_s)  # a real backend call
         if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
             finished = answered == requests
             break
     wall = time.perf_counter() - t0
-    c = getattr(backend, "counters", {})
+    c = backend.counters
     calls = int(c.get("queries", cmd.counters["states"]))
     hits = int(c.get("cache_hits", 0))
     lat = np.array(latencies) if latencies else np.zeros(1)
-    close = getattr(backend, "close", None)
-    if close is not None:
-        close()
+    backend.close()
     return {
         "benchmark": "commander",
         "backend": cfg.commander.backend,
-        "model": getattr(getattr(backend, "client", None), "model", ""),
+        "model": backend.model,
         "requests": requests,
         "requests_answered": answered,
         "finished": finished,

@@ -278,9 +278,8 @@ class InProcessRecording:
                 reasoning=commander.backend.name,
             ), "commander-0", worker=0)  # fmt: skip
             first_id = int(req.request_ids[0]) if len(req.request_ids) else 0
-            drain = getattr(commander.backend, "drain_records", None)
-            if drain is not None:  # an LLM: one entry per backend call, cache hit or fallback
-                for rec in drain():  # (the same messages the commander service publishes)
+            if commander.backend.records_queries:  # an LLM: one entry per call, hit or fallback
+                for rec in commander.backend.drain_records():
                     self.write(topics.QUERY_LOG, query_log_msg(rec, first_id), "commander-0")
             else:
                 self.write(topics.QUERY_LOG, pb.CommanderQueryLog(
@@ -300,13 +299,11 @@ class InProcessRecording:
         mix = stats.get("mixing")
         if mix is None:
             return
-        for q in mix.get("queries", []):
-            self.write(topics.QUERY_LOG, pb.CommanderQueryLog(
-                kind=pb.CommanderQueryLog.KIND_WEIGHTS, backend=str(q.get("backend", "")),
-                prompt=q.get("prompt", ""), raw_reply=q.get("raw_reply", ""),
-                error=q.get("error", ""), cache_hit=bool(q.get("cache_hit")),
-                attempt=int(q.get("attempt") or 0), latency_s=float(q.get("latency_s") or 0.0),
-            ), "commander-0")  # fmt: skip
+        from dagcraft.services.commander.service import query_log_msg
+
+        if trainer.board.backend is not None:
+            for rec in trainer.board.backend.drain_records():
+                self.write(topics.QUERY_LOG, query_log_msg(rec), "commander-0")
         vec = mix.get("weight_vector") or {}
         self.write(topics.WEIGHTS, pb.WeightVector(
             intervention_id=int(vec.get("intervention_id", 0)), update=int(stats["update"]) + 1,

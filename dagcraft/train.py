@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from dagcraft.config import TrainConfig
-from dagcraft.services.commander.core import Commander, make_backend, make_weights_asker
+from dagcraft.config import LLM_BACKENDS, TrainConfig
+from dagcraft.services.commander.core import Commander, make_backend
 from dagcraft.services.learner.mappo import MAPPOLearner
 from dagcraft.services.learner.progress import EpisodeTracker, finish_stats
 from dagcraft.services.sim.worker import SimWorker
@@ -107,9 +107,8 @@ class Trainer:
             llm_queries=self.worker.controller.counters["queries"],
             staleness_resets=self.worker.controller.counters["stale"],
         )
-        llm = getattr(self.commander.backend, "counters", None) if self.commander else None
-        if llm is not None:  # an LLM commander: backend calls, not env requests
-            stats["commander"] = dict(llm)
+        if self.commander is not None and self.commander.backend.counters:
+            stats["commander"] = dict(self.commander.backend.counters)  # LLM calls, not requests
         self.history.append(stats)
         return stats
 
@@ -129,9 +128,9 @@ def build_trainer(cfg: TrainConfig, spec: WorldSpec | None = None) -> Trainer:
     if cfg.mode == "mixing":
         from dagcraft.services.commander.mixing import MixingBoard
 
-        asker = make_weights_asker(cfg)  # an LLM answers the weight queries, or None
-        board = MixingBoard(spec, cfg.mixing, ask=asker,
-                            scripted=cfg.commander.backend == "scripted")  # fmt: skip
+        name = cfg.commander.backend
+        backend = make_backend(name, spec, cfg) if name in ("scripted", *LLM_BACKENDS) else None
+        board = MixingBoard(spec, cfg.mixing, backend=backend)
         try:
             board.schedule_shift(cfg.shift.at_update, cfg.shift.aliases, query=cfg.shift.query)
         except ValueError as exc:  # a typo fails now, not 500 updates into the run
@@ -229,9 +228,10 @@ def train(
         if bar is not None:
             bar.close()
     trainer.save()
-    close = getattr(trainer.commander.backend, "close", None) if trainer.commander else None
-    if close is not None:  # an LLM backend persists its cache
-        close()
+    if trainer.commander is not None:  # an LLM backend persists its cache
+        trainer.commander.backend.close()
+    if trainer.board is not None:
+        trainer.board.close()
     return trainer
 
 

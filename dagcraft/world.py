@@ -235,6 +235,22 @@ class WorldSpec:
                 out.append(s)
         return out
 
+    def reachable_inventories(self) -> tuple[int, ...]:
+        """Every inventory reachable from the empty one by doing feasible subtasks, sorted."""
+        return self._reachable
+
+    @cached_property
+    def _reachable(self) -> tuple[int, ...]:
+        seen, todo = {0}, [0]
+        while todo:
+            bits = todo.pop()
+            for sub in self.available(bits):
+                nxt = bits | self.bits([sub.produces])
+                if nxt not in seen:
+                    seen.add(nxt)
+                    todo.append(nxt)
+        return tuple(sorted(seen))
+
     # ---- targets (zones with subtasks, and the enemy) -----------------------------------------
     @cached_property
     def targets(self) -> tuple[Target, ...]:

@@ -126,15 +126,7 @@ class Example:
 
 def reachable_states(spec: WorldSpec) -> list[int]:
     """Every inventory reachable from the empty one by doing feasible subtasks, sorted."""
-    seen, todo = {0}, [0]
-    while todo:
-        bits = todo.pop()
-        for sub in spec.available(bits):
-            nxt = bits | spec.bits([sub.produces])
-            if nxt not in seen:
-                seen.add(nxt)
-                todo.append(nxt)
-    return sorted(seen)
+    return list(spec.reachable_inventories())
 
 
 def subtask_depths(spec: WorldSpec) -> dict[str, int]:

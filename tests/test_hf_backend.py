@@ -18,7 +18,6 @@ from dagcraft.services.commander.llm import (
     HFClient,
     LLMBackend,
     LLMSettings,
-    WeightsAsker,
 )
 from dagcraft.services.commander.mixing import parse_weights_reply, situation_report
 from dagcraft.services.commander.replies import parse_assignment
@@ -90,13 +89,14 @@ def test_feasible_constraint_leaves_nothing_to_fall_back_on(tiny):
 
 
 def test_weight_query_reply_parses_with_every_key(tiny):
-    asker = WeightsAsker(HFClient(CommanderConfig(model=tiny, reasoning_tokens=4)))
+    backend = LLMBackend(SPEC, HFClient(CommanderConfig(model=tiny, reasoning_tokens=4)))
     prompt = situation_report(
         SPEC, trigger="plateau", completion={s.name: 0.2 for s in SPEC.subtasks}, td_mean=0.1,
         td_var=0.3, weights=[1.0] * len(SPEC.targets), memory=[],
         display_names={"workbench": "Zylorg"},
     )  # fmt: skip
-    text = asker(prompt)
+    text, cached = backend.ask_weights(prompt)
+    assert not cached and backend.drain_records()[0].kind == "weights"
     parsed = parse_weights_reply(text, SPEC, {"workbench": "Zylorg"})
     assert parsed.missing == [] and parsed.unknown_keys == []
     assert '"w_zylorg"' in text

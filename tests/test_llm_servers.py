@@ -7,13 +7,10 @@ from __future__ import annotations
 
 import json
 import socket
-import threading
 import time
 
 import pytest
-import uvicorn
-from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fake_llm import FakeLLMServer, good
 
 from dagcraft.config import CommanderConfig
 from dagcraft.contracts import Source, State, Trigger
@@ -29,76 +26,6 @@ SPEC = load_world()
 OPT = SPEC.option_index
 WOOD_STONE = SPEC.bits(["wood", "stone"])
 SECRET = "sk-test-very-secret-key-123"
-
-
-def good(a0="CRAFT_PICKAXE", a1="CRAFT_PICKAXE") -> str:
-    return json.dumps(
-        {"dag_check": "wood and stone are had", "agent_0_option": a0, "agent_1_option": a1}
-    )
-
-
-class FakeLLMServer:
-    """One server speaking both APIs; ``script`` is a list of behaviours, one per request
-    (the last one repeats): a reply text, or "500", or ("slow", seconds, text)."""
-
-    def __init__(self):
-        self.script: list = [good()]
-        self.requests: list[dict] = []
-        self.headers: list[dict] = []
-        app = FastAPI()
-
-        @app.post("/api/chat")
-        async def chat(req: Request):
-            return await self._answer(req, ollama=True)
-
-        @app.post("/v1/chat/completions")
-        async def completions(req: Request):
-            return await self._answer(req, ollama=False)
-
-        @app.get("/api/tags")
-        async def tags():
-            return {"models": [{"name": "qwen2.5:7b", "model": "qwen2.5:7b", "size": 1,
-                                "digest": "0", "modified_at": "2026-12-13T00:00:00Z"}]}  # fmt: skip
-
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            self.port = s.getsockname()[1]
-        cfg = uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning")
-        self.server = uvicorn.Server(cfg)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-
-    async def _answer(self, req: Request, *, ollama: bool):
-        body = await req.json()
-        self.requests.append(body)
-        self.headers.append(dict(req.headers))
-        i = min(len(self.requests) - 1, len(self.script) - 1)
-        what = self.script[i]
-        if what == "500":
-            return JSONResponse({"error": "model crashed"}, status_code=500)
-        if isinstance(what, tuple):  # ("slow", seconds, text)
-            import asyncio
-
-            await asyncio.sleep(what[1])
-            what = what[2]
-        if ollama:
-            return {"model": body["model"], "created_at": "2026-12-13T00:00:00Z",
-                    "message": {"role": "assistant", "content": what}, "done": True}  # fmt: skip
-        return {"id": "x", "object": "chat.completion", "model": body["model"],
-                "choices": [{"index": 0, "message": {"role": "assistant", "content": what},
-                             "finish_reason": "stop"}]}  # fmt: skip
-
-    def __enter__(self):
-        self.thread.start()
-        deadline = time.monotonic() + 10
-        while not self.server.started:
-            if time.monotonic() > deadline:
-                raise RuntimeError("fake server did not start")
-            time.sleep(0.02)
-        return self
-
-    def __exit__(self, *exc):
-        self.server.should_exit = True
-        self.thread.join(timeout=5)
 
 
 @pytest.fixture(scope="module")

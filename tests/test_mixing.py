@@ -13,6 +13,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from dagcraft.services.commander.core import OracleBackend, ScriptedWeights
+from dagcraft.services.commander.llm import LLMBackend, LLMSettings, ScriptedClient
 from dagcraft.services.commander.mixing import (
     INSTRUCTION,
     CriticTrigger,
@@ -20,7 +22,6 @@ from dagcraft.services.commander.mixing import (
     MixingBoard,
     MixingConfig,
     Rollback,
-    ScriptedWeights,
     WeightBridge,
     apply_guardrails,
     clip_logits,
@@ -470,7 +471,7 @@ def test_report_has_the_five_parts_and_aliases():
 
 
 def test_aliases_map_replies_back():
-    board = MixingBoard(SPEC, scripted=False)
+    board = MixingBoard(SPEC)  # nobody to ask
     board.set_alias("workbench", "Furnace")
     assert board.aliases["workbench"] == "Furnace"
     p = parse_weights_reply('{"w_furnace": 2.0, "w_workbench": 5.0}', SPEC, board.aliases)
@@ -486,7 +487,7 @@ def test_aliases_map_replies_back():
 
 
 def test_scripted_hierarchy_follows_the_dag():
-    logits, reasoning = ScriptedWeights(SPEC).weights("any report")
+    logits, reasoning = ScriptedWeights(SPEC).scripted_logits()
     by = dict(zip(NAMES, logits, strict=True))
     assert by["wood"] == by["stone"] > by["workbench"] > by["iron"] > by["enemy"] > by["gold"]
     assert reasoning
@@ -515,10 +516,16 @@ class Flaky:
         return self.reply
 
 
+def llm_backend(ask, **settings):
+    """The LLM backend (its cache, breaker and records) over a scripted chat client that
+    answers each situation report with ``ask(prompt)`` (which may raise)."""
+    client = ScriptedClient(lambda messages: ask(messages[-1]["content"]))
+    return LLMBackend(SPEC, client, LLMSettings(breaker_failures=100, **settings))
+
+
 def test_bridge_retries_with_exponential_backoff():
     sleeps = []
-    backend = Flaky(2)
-    with WeightBridge(backend, sleep=sleeps.append) as bridge:
+    with WeightBridge(llm_backend(Flaky(2)), sleep=sleeps.append) as bridge:
         bridge.submit("prompt")
         assert bridge.wait_idle(5)
         replies = bridge.take_pending()
@@ -529,7 +536,7 @@ def test_bridge_retries_with_exponential_backoff():
 
 def test_bridge_counts_a_failure_after_the_retries():
     sleeps = []
-    with WeightBridge(Flaky(99), sleep=sleeps.append) as bridge:
+    with WeightBridge(llm_backend(Flaky(99)), sleep=sleeps.append) as bridge:
         bridge.submit("prompt")
         assert bridge.wait_idle(5)
         (reply,) = bridge.take_pending()
@@ -538,14 +545,15 @@ def test_bridge_counts_a_failure_after_the_retries():
     assert bridge.counters["calls"] == 4
 
 
-def test_bridge_submit_returns_immediately_and_caches():
+def test_bridge_submit_returns_immediately_and_the_backend_caches():
     gate = threading.Event()
 
     def slow(prompt):
         gate.wait(5)
         return f'{{"w_wood": {len(prompt)}}}'
 
-    with WeightBridge(slow) as bridge:
+    backend = llm_backend(slow)
+    with WeightBridge(backend) as bridge:
         bridge.submit("abc")
         assert bridge.take_pending() == [] and bridge.in_flight == 1  # still thinking
         gate.set()
@@ -557,20 +565,35 @@ def test_bridge_submit_returns_immediately_and_caches():
         replies = bridge.take_pending()
     assert [r.cached for r in replies] == [True, False]  # "abc" again: from the cache
     assert [r.text for r in replies] == ['{"w_wood": 3}', '{"w_wood": 4}']
-    assert bridge.counters["calls"] == 2 and bridge.counters["cache_hits"] == 1
+    assert len(backend.client.calls) == 2 and bridge.counters["cache_hits"] == 1
+    assert [r.cache_hit for r in backend.drain_records()] == [False, True, False]
 
 
-def test_bridge_cache_hit_skips_the_backend():
-    backend = Flaky(0)
+def test_bridge_cache_hit_skips_the_backend_and_a_bad_reply_is_forgotten():
+    backend = llm_backend(Flaky(0))
     bridge = WeightBridge(backend, threaded=False)
     bridge.submit("same")
     bridge.submit("same")
     a, b = bridge.take_pending()
     assert a.text == b.text and (a.cached, b.cached) == (False, True)
-    assert backend.calls == 1 and bridge.counters["cache_hits"] == 1
+    assert len(backend.client.calls) == 1 and bridge.counters["cache_hits"] == 1
     bridge.invalidate("same")
     bridge.submit("same")
-    assert backend.calls == 2
+    assert len(backend.client.calls) == 2
+
+
+def test_the_weights_cache_is_bounded_and_an_open_breaker_fails_fast():
+    backend = llm_backend(Flaky(0), cache_size=2)
+    for prompt in ("a", "b", "c"):
+        backend.ask_weights(prompt)
+    assert len(backend.cache.data) == 2  # the LRU bound of the one prompt cache
+    dead = LLMBackend(SPEC, ScriptedClient([TimeoutError("down")]), LLMSettings(breaker_failures=2))
+    for _ in range(2):
+        with pytest.raises(Exception, match="TimeoutError"):
+            dead.ask_weights("report")
+    with pytest.raises(Exception, match="circuit breaker is open"):
+        dead.ask_weights("report")
+    assert len(dead.client.calls) == 2  # the third never reached the server
 
 
 # ---- the board end to end ----------------------------------------------------------------------
@@ -589,7 +612,7 @@ def run_until_fire(board, completion=None, start=0, limit=200):
 
 
 def test_board_end_to_end_with_the_scripted_backend():
-    board = MixingBoard(SPEC)
+    board = MixingBoard(SPEC, backend=ScriptedWeights(SPEC))
     assert board.backend_name == "scripted"
     before = board.weights.copy()
     assert before.sum() == pytest.approx(7.0)
@@ -632,7 +655,7 @@ def test_board_leaves_a_mastered_run_alone():
         w = ema(soft, w, 0.2)
     assert [NAMES[g] for g in planner.set_weights(w)[wood]] == ["bridge", "stone"]
     # the board, fed a mastered run and TD-variance spikes, asks nothing and keeps its weights
-    board = MixingBoard(SPEC)
+    board = MixingBoard(SPEC, backend=ScriptedWeights(SPEC))
     before = board.weights.copy()
     for u in range(200):
         var = 5.0 if u % 30 == 29 else calm(u)
@@ -642,7 +665,7 @@ def test_board_leaves_a_mastered_run_alone():
 
 
 def test_board_without_ema_applies_the_softmax_exactly():
-    board = MixingBoard(SPEC, MixingConfig(ema=False))
+    board = MixingBoard(SPEC, MixingConfig(ema=False), backend=ScriptedWeights(SPEC))
     u, _ = run_until_fire(board, limit=30)
     out = board.on_update(u + 1, flat(0.5), 0.1, 1.0, -0.5)
     soft = softmax_budget(clip_logits(ScriptedWeights(SPEC).logits))
@@ -651,7 +674,7 @@ def test_board_without_ema_applies_the_softmax_exactly():
 
 
 def test_board_guardrails_apply_to_the_reply():
-    board = MixingBoard(SPEC, MixingConfig(ema=False))
+    board = MixingBoard(SPEC, MixingConfig(ema=False), backend=ScriptedWeights(SPEC))
     completion = {**flat(0.0), "wood": 0.5, "stone": 0.5}  # pickaxe not reached: iron locked
     u, _ = run_until_fire(board, completion, limit=30)
     out = board.on_update(u + 1, completion, 0.1, 1.0, -0.5)
@@ -662,7 +685,7 @@ def test_board_guardrails_apply_to_the_reply():
 
 
 def test_board_alias_semantic_shift_with_the_scripted_backend():
-    board = MixingBoard(SPEC, MixingConfig(ema=False))
+    board = MixingBoard(SPEC, MixingConfig(ema=False), backend=ScriptedWeights(SPEC))
     board.set_alias("workbench", "Furnace")
     u, _ = run_until_fire(board, limit=30)
     assert "w_furnace" in board.last_prompt and "Workbench" not in board.last_prompt
@@ -680,7 +703,7 @@ def test_a_shift_with_query_asks_once_at_the_rename_even_with_the_trigger_shut()
 
     for query in (False, True):
         prompts_seen.clear()
-        board = MixingBoard(SPEC, MixingConfig(ema=False), ask=llm, threaded=False)
+        board = MixingBoard(SPEC, MixingConfig(ema=False), backend=llm_backend(llm), threaded=False)
         board.schedule_shift(3, {"workbench": "Furnace"}, query=query)
         outs = [board.on_update(u, flat(1.0), 0.1, 1.0, 1.0) for u in range(6)]  # mastered
         assert all(o["trigger"] is None for o in outs)  # the trigger never opens
@@ -697,7 +720,7 @@ def test_a_shift_with_query_asks_once_at_the_rename_even_with_the_trigger_shut()
 
 def test_board_counts_unknown_keys_parse_failures_and_backend_failures():
     replies = iter(['{"w_wood": 3, "w_workbench": 1}', "sorry, no idea"])
-    board = MixingBoard(SPEC, ask=lambda p: next(replies), threaded=False)
+    board = MixingBoard(SPEC, backend=llm_backend(lambda p: next(replies)), threaded=False)
     board.set_alias("workbench", "Furnace")
     u, _ = run_until_fire(board, limit=30)
     out = board.on_update(u + 1, flat(0.5), 0.1, 1.0, -0.5)
@@ -710,13 +733,14 @@ def test_board_counts_unknown_keys_parse_failures_and_backend_failures():
     assert board.weights.tolist() == w.tolist()
 
     sleeps = []
-    board = MixingBoard(SPEC, ask=Flaky(99), sleep=sleeps.append, threaded=False)
+    board = MixingBoard(SPEC, backend=llm_backend(Flaky(99)), sleep=sleeps.append, threaded=False)
     w = board.weights.copy()
     u, _ = run_until_fire(board, limit=30)
     out = board.on_update(u + 1, flat(0.5), 0.1, 1.0, -0.5)
     assert board.counters["backend_failures"] == 1 and out["intervention"] is None
     assert board.weights.tolist() == w.tolist() and sleeps == [1.0, 2.0, 4.0]
-    assert out["queries"][0]["error"].startswith("TimeoutError")
+    records = board.backend.drain_records()  # every attempt is in the query records
+    assert len(records) == 4 and all("TimeoutError" in r.error for r in records)
 
 
 def test_board_with_a_threaded_backend():
@@ -726,7 +750,7 @@ def test_board_with_a_threaded_backend():
         gate.wait(5)
         return "```json\n" + json.dumps(REPLY) + "\n```"
 
-    with MixingBoard(SPEC, MixingConfig(ema=False), ask=llm) as board:
+    with MixingBoard(SPEC, MixingConfig(ema=False), backend=llm_backend(llm)) as board:
         u, _ = run_until_fire(board, limit=30)
         out = board.on_update(u + 1, flat(0.5), 0.1, 1.0, -0.5)
         assert out["intervention"] is None  # the LLM is still thinking: training goes on
@@ -738,7 +762,7 @@ def test_board_with_a_threaded_backend():
 
 
 def test_board_rollback_restores_the_previous_weights():
-    board = MixingBoard(SPEC, MixingConfig(rollback=True))
+    board = MixingBoard(SPEC, MixingConfig(rollback=True), backend=ScriptedWeights(SPEC))
     before = board.weights.copy()
     u, _ = run_until_fire(board, limit=30)
     out = board.on_update(u + 1, flat(0.5), 0.1, 1.0, -0.5)
@@ -754,7 +778,7 @@ def test_board_rollback_restores_the_previous_weights():
 
 
 def test_board_without_rollback_keeps_bad_weights():
-    board = MixingBoard(SPEC)
+    board = MixingBoard(SPEC, backend=ScriptedWeights(SPEC))
     u, _ = run_until_fire(board, limit=30)
     board.on_update(u + 1, flat(0.5), 0.1, 1.0, -0.5)
     w = board.weights.copy()
@@ -765,7 +789,7 @@ def test_board_without_rollback_keeps_bad_weights():
 
 
 def test_board_memory_shows_in_the_next_report_and_lambda_decays():
-    board = MixingBoard(SPEC)
+    board = MixingBoard(SPEC, backend=ScriptedWeights(SPEC))
     u, _ = run_until_fire(board, limit=30)
     board.on_update(u + 1, flat(0.5), 0.1, 1.0, -0.5)
     u, _ = run_until_fire(board, start=u + 2, limit=30)
@@ -777,5 +801,5 @@ def test_board_memory_shows_in_the_next_report_and_lambda_decays():
 def test_board_rejects_a_missing_lambda_subtask():
     with pytest.raises(ValueError, match="lambda_trigger_subtask"):
         MixingBoard(SPEC, MixingConfig(lambda_trigger_subtask="castle"))
-    with pytest.raises(ValueError, match="not both"):
-        MixingBoard(SPEC, ask=lambda p: "", scripted=True)
+    with pytest.raises(ValueError, match="does not answer weight queries"):
+        MixingBoard(SPEC, backend=OracleBackend(SPEC))

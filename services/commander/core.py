@@ -1,33 +1,95 @@
-"""The commander's core: answers option requests, deduplicating identical states (6.3.3).
+"""The commander's core: backends, and the dedup of identical states (6.3.3).
 
-A backend decides for one *state*; this core groups the envs of a request batch by state
-(inventory, current options, triggers), asks once per distinct state and broadcasts the
-decision. Plain Python: the commander service (and the in-process trainer) call it.
+A backend decides for one *state*; :class:`Commander` groups the envs of a request batch by
+state (inventory, current options, triggers), asks once per distinct state and broadcasts the
+decision. :class:`Backend` is the contract every backend fulfils (the oracle, the scripted
+weights, the test fake, every LLM): each optional capability has a default here, so callers
+never probe (``tests/test_backend_contract.py`` runs every backend through it). Plain Python.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Protocol
+import json
+from typing import Any
 
 import numpy as np
 
-from dagcraft.contracts import Answer, Decision, Source, State
+from dagcraft.contracts import Answer, Decision, QueryRecord, Source, State
+from dagcraft.services.commander.mixing.report import target_depths, weight_key
 from dagcraft.services.commander.oracle import OraclePlanner
 from dagcraft.world import WorldSpec
 
 
-class Backend(Protocol):
-    name: str
+class Backend:
+    """What a commander backend is. Subclasses set the class attributes that describe them and
+    implement the capabilities they have:
 
-    def decide(self, states: list[State]) -> list[Decision]: ...
+    - ``options``: :meth:`decide` (HRL assignments), and :meth:`peek` if it can answer some
+      states without work (an LLM's prompt cache);
+    - ``weights``: :meth:`ask_weights` / :meth:`forget_weights` (the Mixing Board's queries).
 
+    Everything else has a working default: no aliases kept beyond ``display_names``, no query
+    records, no counters, nothing to close.
+    """
 
-class OracleBackend:
-    name = "oracle"
-    fast = True  # a table lookup: answered inline, no queue
+    name = "backend"
+    model = ""
+    fast = False
+    """Answers in microseconds: the commander answers it inline (no queue, no thread)."""
+    options = False
+    """Decides option assignments (:meth:`decide`)."""
+    weights = False
+    """Answers the Mixing Board's weight queries (:meth:`ask_weights`)."""
+    inventory_only = False
+    """Its decisions depend on the inventory alone: the commander dedups on the inventory."""
+    records_queries = False
+    """It logs its own queries (:meth:`drain_records`); else the commander logs one summary
+    record per answer."""
 
     def __init__(self, spec: WorldSpec):
+        self.spec = spec
+        self.display_names: dict[str, str] = dict(spec.display_names)
+        self.counters: dict[str, int] = {}
+
+    def decide(self, states: list[State]) -> list[Decision]:
+        """One decision per state, in order."""
+        raise NotImplementedError(f"commander backend {self.name!r} does not decide options")
+
+    def peek(self, state: State) -> Decision | None:
+        """The decision for ``state`` if it costs nothing (a cache hit), else None."""
+        return None
+
+    def ask_weights(self, prompt: str) -> tuple[str, bool]:
+        """The reply text to a Mixing Board situation report, and whether it came from a cache.
+        Raises on failure (the board's bridge retries)."""
+        raise NotImplementedError(f"commander backend {self.name!r} does not answer weights")
+
+    def forget_weights(self, prompt: str) -> None:
+        """Drop a cached reply to ``prompt`` (the board could not parse it)."""
+
+    def set_alias(self, target: str, display: str) -> None:
+        """Show ``target`` under ``display`` in prompts and replies from now on (7.4.3)."""
+        self.display_names[target] = display
+
+    def drain_records(self) -> list[QueryRecord]:
+        """The query records since the last call (``records_queries`` backends)."""
+        return []
+
+    def close(self) -> None:
+        """Persist what should outlive the run and release clients."""
+
+
+class OracleBackend(Backend):
+    """The DAG oracle: a table lookup over inventories (the thesis's programmed commander)."""
+
+    name = "oracle"
+    fast = True
+    options = True
+    inventory_only = True  # the plan is a function of the inventory
+
+    def __init__(self, spec: WorldSpec):
+        super().__init__(spec)
         self.planner = OraclePlanner(spec)
 
     def decide(self, states: list[State]) -> list[Decision]:
@@ -35,13 +97,15 @@ class OracleBackend:
         return [Decision(tuple(int(o) for o in p), Source.ORACLE) for p in plans]
 
 
-class FakeBackend:
-    """Scripted decisions for tests: a function of the state, or a fixed answer."""
+class FakeBackend(Backend):
+    """Scripted decisions for tests: a function of the state, or a fixed answer (None keeps
+    the agents' options)."""
 
     name = "fake"
+    options = True
 
     def __init__(self, spec: WorldSpec, script=None):
-        self.spec = spec
+        super().__init__(spec)
         self.script = script
         self.calls: list[State] = []
 
@@ -56,15 +120,56 @@ class FakeBackend:
         return out
 
 
+class ScriptedWeights(Backend):
+    """The Mixing Board's programmed commander: a fixed priority hierarchy from the DAG, so the
+    loop runs with no LLM. A target's logit is ``top - step * depth`` (:func:`target_depths`),
+    so deeper targets get lower logits than their prerequisites. In the default world (top 3,
+    step 0.5, tau 0.5) the softmax weights are about 2.42 for each root target, 0.89 one layer
+    down, 0.33 two down, ...: the thesis's Qwen profile (wood = stone 2.33, workbench 1.51,
+    iron 0.38). The reply is rendered as JSON under the current display names, so it goes
+    through the same parsing as an LLM's."""
+
+    name = "scripted"
+    fast = True
+    weights = True
+    records_queries = True
+
+    def __init__(self, spec: WorldSpec, top: float = 3.0, step: float = 0.5):
+        super().__init__(spec)
+        self.logits = top - step * target_depths(spec).astype(np.float64)
+        self.calls = 0
+        self._records: list[QueryRecord] = []
+
+    def scripted_logits(self) -> tuple[np.ndarray, str]:
+        """The fixed logits (one per target) and a reasoning line."""
+        return self.logits.copy(), "Scripted DAG hierarchy: prerequisites before what they unlock."
+
+    def ask_weights(self, prompt: str) -> tuple[str, bool]:
+        self.calls += 1
+        logits, reasoning = self.scripted_logits()
+        reply: dict[str, Any] = {"reasoning": reasoning}
+        for t in self.spec.targets:
+            reply[weight_key(self.display_names[t.name])] = round(float(logits[t.index]), 6)
+        text = json.dumps(reply)
+        self._records.append(QueryRecord("weights", self.name, prompt=prompt, raw_reply=text))
+        return text, False
+
+    def drain_records(self) -> list[QueryRecord]:
+        out, self._records = self._records, []
+        return out
+
+
 class Commander:
     """Groups a request batch by state, asks the backend once per distinct state."""
 
     def __init__(self, spec: WorldSpec, backend: Backend, *, dedup_triggers: bool = False):
+        if not backend.options:
+            raise ValueError(f"commander backend {backend.name!r} does not decide options")
         self.spec = spec
         self.backend = backend
         # The oracle ignores options and triggers; an LLM prompt contains them, so by default
         # they are part of the state key (dedup_triggers=False keeps them).
-        self.key_on_inventory_only = backend.name == "oracle" or dedup_triggers
+        self.key_on_inventory_only = backend.inventory_only or dedup_triggers
         self.counters = {"requests": 0, "states": 0}
 
     def _group(self, bits, options, triggers, ages) -> dict[State, list[int]]:
@@ -112,23 +217,27 @@ class Commander:
         self.counters["requests"] += len(env_ids)
         keys = self._group(bits, options, triggers, ages)
         self.counters["states"] += len(keys)
-        peek = getattr(self.backend, "peek", None)
-        known = {st: peek(st) for st in keys} if peek is not None else {}
+        known = {st: self.backend.peek(st) for st in keys}
         hits = [(st, d) for st, d in known.items() if d is not None]
         if hits:
             yield self._part(hits, keys, env_ids, request_ids)
         for st in keys:
-            if known.get(st) is None:
+            if known[st] is None:
                 yield self._part([(st, self.backend.decide([st])[0])], keys, env_ids, request_ids)
 
 
+BACKENDS = ("oracle", "fake", "scripted", "hf", "ollama", "openai")
+
+
 def make_backend(name: str, spec: WorldSpec, cfg=None) -> Backend:
-    """The option backend ``name``; LLM backends (hf, ollama, openai) take their settings from
-    the ``TrainConfig`` ``cfg``."""
+    """The backend ``name``; LLM backends (hf, ollama, openai) take their settings from the
+    ``TrainConfig`` ``cfg``."""
     if name == "oracle":
         return OracleBackend(spec)
     if name == "fake":
         return FakeBackend(spec)
+    if name == "scripted":
+        return ScriptedWeights(spec)
     if name in ("hf", "ollama", "openai"):
         from dagcraft.config import TrainConfig
         from dagcraft.services.commander import llm
@@ -136,13 +245,4 @@ def make_backend(name: str, spec: WorldSpec, cfg=None) -> Backend:
         cfg = cfg or TrainConfig()
         client = llm.client_from_config(dataclasses.replace(cfg.commander, backend=name))
         return llm.LLMBackend(spec, client, llm.settings_from_config(cfg))
-    raise ValueError(f"unknown commander backend {name!r}")
-
-
-def make_weights_asker(cfg):
-    """The Mixing Board's ``ask`` for an LLM commander config (None for scripted/none)."""
-    if cfg.commander.backend not in ("hf", "ollama", "openai"):
-        return None
-    from dagcraft.services.commander import llm
-
-    return llm.WeightsAsker(llm.client_from_config(cfg.commander), cfg.commander.timeout_s)
+    raise ValueError(f"unknown commander backend {name!r} (one of {', '.join(BACKENDS)})")

@@ -13,7 +13,6 @@ The pieces, each replaceable:
   failing (connection refused, timeouts, 5xx) opens a :class:`CircuitBreaker`: queries fall back
   at once until its exponentially growing cool-down ends, then one trial query closes it again.
   Nothing here raises into the training loop: every failure is counted and recorded.
-- :class:`WeightsAsker` adapts a client to the Mixing Board's ``ask(prompt) -> text``.
 
 Every backend call, cache hit and fallback is kept as a :class:`QueryRecord` that the commander
 service publishes as a ``CommanderQueryLog`` message (and so lands in the MCAP recording).
@@ -33,11 +32,11 @@ from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
 
 from dagcraft.config import CommanderConfig
 from dagcraft.contracts import Decision, QueryRecord, Source, State
 from dagcraft.services.commander import prompts
+from dagcraft.services.commander.core import Backend
 from dagcraft.services.commander.oracle import oracle_plan
 from dagcraft.services.commander.replies import ParsedReply, ReplyError, parse_assignment
 from dagcraft.world import WorldSpec
@@ -103,11 +102,18 @@ def assignment_format(spec: WorldSpec, *, reflection: bool, bits: int | None = N
     return ReplyFormat(tuple(fields))
 
 
-class ChatClient(Protocol):
-    name: str
-    model: str
+class ChatClient:
+    """A chat endpoint: :meth:`complete` sends a chat and the reply's format, returns the raw
+    reply text (raising on failure: the backend counts it toward its breaker)."""
 
-    def complete(self, messages: list[dict], fmt: ReplyFormat, timeout_s: float) -> str: ...
+    name = "client"
+    model = ""
+
+    def complete(self, messages: list[dict], fmt: ReplyFormat, timeout_s: float) -> str:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release connections (default: nothing to release)."""
 
 
 # ---- settings ----------------------------------------------------------------------------------
@@ -186,7 +192,7 @@ class PromptCache:
                 if (
                     isinstance(k, str)
                     and isinstance(v, dict)
-                    and isinstance(v.get("options"), list)
+                    and (isinstance(v.get("options"), list) or isinstance(v.get("text"), str))
                 ):
                     self.put(k, v)
         except (OSError, ValueError, TypeError) as exc:
@@ -241,14 +247,19 @@ class _Outcome:
     records: list[QueryRecord] = field(default_factory=list)
 
 
-class LLMBackend:
-    """The commander's backend for an LLM: see the module docstring."""
+class LLMBackend(Backend):
+    """The commander's backend for an LLM: see the module docstring. It answers both query
+    kinds through the same machinery: option assignments (:meth:`decide`) and the Mixing
+    Board's weights (:meth:`ask_weights`): one bounded prompt cache, one circuit breaker, one
+    JSON extractor (``replies.json_objects``), one stream of query records."""
 
-    fast = False  # answered off the bus callback thread (a query takes seconds)
+    options = True
+    weights = True
+    records_queries = True
 
     def __init__(self, spec: WorldSpec, client: ChatClient, settings: LLMSettings | None = None,
                  display_names: dict[str, str] | None = None):  # fmt: skip
-        self.spec = spec
+        super().__init__(spec)
         self.client = client
         self.s = settings or LLMSettings()
         if self.s.fallback not in ("previous", "oracle"):
@@ -256,7 +267,8 @@ class LLMBackend:
         if self.s.constrain not in ("names", "feasible"):
             raise ValueError(f"constrain must be 'names' or 'feasible', got {self.s.constrain!r}")
         self.name = client.name
-        self.display_names = dict(display_names or {})
+        self.model = client.model
+        self.display_names.update(display_names or {})
         self.cache = PromptCache(self.s.cache_size, self.s.cache_path)
         self.breaker = CircuitBreaker(
             self.s.breaker_failures, self.s.breaker_cooldown_s, self.s.breaker_max_cooldown_s
@@ -264,11 +276,11 @@ class LLMBackend:
         self.records: deque[QueryRecord] = deque(maxlen=10_000)
         self.counters = dict.fromkeys(
             ("decisions", "queries", "cache_hits", "parse_failures", "repairs", "repaired",
-             "fallbacks", "backend_errors", "breaker_open_skips"), 0,
+             "fallbacks", "backend_errors", "breaker_open_skips", "weight_queries"), 0,
         )  # fmt: skip
         self._lock = threading.Lock()
 
-    # the Backend protocol
+    # ---- option assignments (HRL) -------------------------------------------------------------
     def decide(self, states: list[State]) -> list[Decision]:
         with self._lock:
             return [self._decide_one(s) for s in states]
@@ -419,15 +431,59 @@ class LLMBackend:
             self.records.clear()
         return out
 
-    def set_alias(self, target: str, display: str) -> None:
-        self.display_names[target] = display
+    # ---- the Mixing Board's weight queries ----------------------------------------------------
+    def ask_weights(self, prompt: str) -> tuple[str, bool]:
+        """The reply to a situation report (5.4): the report as the user turn; the reply format
+        is a reasoning string then one number per ``w_<display>`` key the report lists (read
+        from the report itself, so aliases after a semantic shift apply). Cached by prompt
+        (:meth:`forget_weights` drops a reply that did not parse); a failure raises
+        :class:`BackendError` (the board's bridge retries) and counts toward the breaker."""
+        msgs = [{"role": "user", "content": prompt}]
+        with self._lock:
+            key = PromptCache.key(self.client.model, msgs)
+            hit = self.cache.get(key)
+            if hit is not None and isinstance(hit.get("text"), str):
+                self.counters["cache_hits"] += 1
+                self._record(QueryRecord("weights", self.name, self.client.model, prompt,
+                                         raw_reply=hit["text"], cache_hit=True))  # fmt: skip
+                return hit["text"], True
+            rec = QueryRecord("weights", self.name, self.client.model, prompt)
+            if not self.breaker.allow():
+                self.counters["breaker_open_skips"] += 1
+                rec.error = "backend error: the circuit breaker is open"
+                self._record(rec)
+                raise BackendError("the backend's circuit breaker is open")
+            keys = _WEIGHT_KEY.findall(prompt)
+            fmt = ReplyFormat((("reasoning", TEXT, ()), *((k, NUMBER, ()) for k in keys)))
+            self.counters["queries"] += 1
+            self.counters["weight_queries"] += 1
+            t0 = time.perf_counter()
+            try:
+                raw = self.client.complete(msgs, fmt, self.s.timeout_s)
+                if not isinstance(raw, str):
+                    raise BackendError(f"the client returned {type(raw).__name__}, not text")
+            except Exception as exc:  # counted, breaker, re-raised for the bridge's retry
+                rec.latency_s = time.perf_counter() - t0
+                rec.error = f"backend error: {_describe(exc)}"
+                self.counters["backend_errors"] += 1
+                self.breaker.failure()
+                self._record(rec)
+                raise BackendError(rec.error) from None
+            rec.latency_s, rec.raw_reply = time.perf_counter() - t0, raw
+            self.breaker.success()
+            self._record(rec)
+            self.cache.put(key, {"text": raw})
+            return raw, False
+
+    def forget_weights(self, prompt: str) -> None:
+        with self._lock:
+            key = PromptCache.key(self.client.model, [{"role": "user", "content": prompt}])
+            self.cache.data.pop(key, None)
 
     def close(self) -> None:
         if self.s.cache_path:
             self.cache.save()
-        close = getattr(self.client, "close", None)
-        if close is not None:
-            close()
+        self.client.close()
 
 
 _logged: set[str] = set()
@@ -456,7 +512,7 @@ def redact(text: str) -> str:
 # ---- clients -----------------------------------------------------------------------------------
 
 
-class OllamaClient:
+class OllamaClient(ChatClient):
     """The official ``ollama`` client; the reply format goes as a JSON schema in ``format``.
     The client's own timeout is None (waits forever) unless given: it is always given here."""
 
@@ -501,7 +557,7 @@ class OllamaClient:
         return [m.model for m in listed.models]
 
 
-class OpenAIClient:
+class OpenAIClient(ChatClient):
     """Any OpenAI-compatible ``/chat/completions`` endpoint (vLLM, llama.cpp server, cloud
     gateways such as Gemini's OpenAI-compatible API). The key is read from the environment
     variable named ``api_key_env`` at each call; it never enters a log or record."""
@@ -546,7 +602,7 @@ class OpenAIClient:
         self.http.close()
 
 
-class HFClient:
+class HFClient(ChatClient):
     """A local transformers model (default SmolLM2-135M-Instruct), decoding under the reply
     format (``hf.ConstrainedDecoder``): every reply is valid JSON with allowed option names.
     The timeout is not enforced mid-generation (it is bounded by ``reasoning_tokens`` and the
@@ -589,7 +645,7 @@ class HFClient:
             torch.set_num_threads(before)
 
 
-class ScriptedClient:
+class ScriptedClient(ChatClient):
     """A client whose replies are scripted: a list (cycled), or ``fn(messages) -> text``;
     an Exception instance in the list is raised. For tests and the fake backend."""
 
@@ -623,25 +679,6 @@ def make_client(kind: str, s: CommanderConfig) -> ChatClient:
 # ---- the Mixing Board's weight query -------------------------------------------------------------
 
 _WEIGHT_KEY = re.compile(r'^\s*"(w_[^"]+)":\s*<float', re.M)
-
-
-class WeightsAsker:
-    """``ask(prompt) -> reply text`` for the Mixing Board (5.4): the situation report as the
-    user turn; the reply format is a reasoning string then one number per ``w_<display>`` key
-    the report lists (read from the report itself, so aliases after a semantic shift apply).
-    Exceptions propagate: the board's WeightBridge retries and counts them."""
-
-    def __init__(self, client: ChatClient, timeout_s: float = 30.0):
-        self.client = client
-        self.name = client.name
-        self.model = client.model
-        self.timeout_s = timeout_s
-
-    def __call__(self, prompt: str) -> str:
-        keys = _WEIGHT_KEY.findall(prompt)
-        fields = [("reasoning", TEXT, ())] + [(k, NUMBER, ()) for k in keys]
-        return self.client.complete([{"role": "user", "content": prompt}],
-                                    ReplyFormat(tuple(fields)), self.timeout_s)  # fmt: skip
 
 
 # ---- from a config ---------------------------------------------------------------------------

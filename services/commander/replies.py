@@ -33,50 +33,49 @@ class ParsedReply:
         return json.dumps(out, sort_keys=True)
 
 
+def _keep_constant(name: str) -> str:
+    return name  # NaN / Infinity / -Infinity stay strings: non-numeric, so an error if used
+
+
+_DECODER = json.JSONDecoder(parse_constant=_keep_constant)
+MAX_CANDIDATES = 256
+"""At most this many ``{`` positions are tried per reply, so the work on pathological text (an
+18k-character ``{"a":{"a":...`` reply) is bounded whatever the generation limit."""
+
+
+def json_objects(text: str):
+    """Yield the JSON objects embedded in ``text``, in order: those of its fenced code blocks
+    first, then those of the whole text. Models wrap JSON in prose and code fences; the thesis's
+    replies did too. The one JSON extractor of the commander (assignments and Mixing Board
+    weights): each try is one ``raw_decode`` from a ``{`` (a parse never rescans what it
+    accepted), at most :data:`MAX_CANDIDATES` tries per call."""
+    if not isinstance(text, str):
+        return
+    budget = MAX_CANDIDATES
+    for chunk in [m.group(1) for m in _FENCE.finditer(text)] + [text]:
+        i = chunk.find("{")
+        while i != -1 and budget > 0:
+            budget -= 1
+            try:
+                obj, end = _DECODER.raw_decode(chunk, i)
+            except (ValueError, RecursionError):
+                obj, end = None, i + 1
+            if isinstance(obj, dict):
+                yield obj
+            else:
+                end = i + 1
+            i = chunk.find("{", end)
+
+
 def extract_json(text: str) -> dict:
-    """The first JSON object in ``text``: a fenced block's, else the first balanced ``{...}``
-    that parses. Models wrap JSON in prose and code fences; the thesis's replies did too."""
+    """The first JSON object in ``text`` (see :func:`json_objects`)."""
     if not isinstance(text, str):
         raise ReplyError(f"the reply is {type(text).__name__}, not text")
-    candidates = [m.group(1) for m in _FENCE.finditer(text)] + [text]
-    for chunk in candidates:
-        start = chunk.find("{")
-        while start != -1:
-            obj = _balanced_object(chunk, start)
-            if obj is not None:
-                try:
-                    value = json.loads(obj)
-                except (json.JSONDecodeError, RecursionError):
-                    value = None
-                if isinstance(value, dict):
-                    return value
-            start = chunk.find("{", start + 1)
+    for obj in json_objects(text):
+        return obj
     if not text.strip():
         raise ReplyError("the reply was empty")
     raise ReplyError("no JSON object found in the reply")
-
-
-def _balanced_object(s: str, start: int) -> str | None:
-    """``s[start:end]`` where the brace at ``start`` closes (strings respected), or None."""
-    depth, in_str, esc = 0, False, False
-    for i in range(start, len(s)):
-        c = s[i]
-        if in_str:
-            if esc:
-                esc = False
-            elif c == "\\":
-                esc = True
-            elif c == '"':
-                in_str = False
-        elif c == '"':
-            in_str = True
-        elif c == "{":
-            depth += 1
-        elif c == "}":
-            depth -= 1
-            if depth == 0:
-                return s[start : i + 1]
-    return None
 
 
 def _text(value) -> str:

@@ -18,9 +18,10 @@ import numpy as np
 
 from dagcraft import codec, topics
 from dagcraft.bus import warn_once
+from dagcraft.config import LLM_BACKENDS
 from dagcraft.proto import pb
 from dagcraft.service import ServiceConfig, ServiceContext, run_service, service_entry
-from dagcraft.services.commander.core import Commander, make_backend, make_weights_asker
+from dagcraft.services.commander.core import Commander, make_backend
 from dagcraft.world import load_world
 from dagcraft.yamlpos import ConfigError
 
@@ -40,17 +41,18 @@ class CommanderService:
         self.reports: queue.Queue = queue.Queue(maxsize=10_000)
         # a backend that answers in microseconds (the oracle) answers in the bus callback;
         # slow ones (LLMs) go through the queue to the worker thread
-        self.inline = getattr(self.commander.backend, "fast", False)
+        self.inline = self.commander.backend.fast
         self._lock = threading.Lock()
         self.tc = tc
         self.board = None
         if tc.mode == "mixing":  # the Mixing Board: weights from training stats (chapter 5)
             from dagcraft.services.commander.mixing import MixingBoard
 
-            self.board = MixingBoard(
-                self.spec, tc.mixing, ask=make_weights_asker(tc),
-                scripted=tc.commander.backend == "scripted",
-            )  # fmt: skip
+            wname = tc.commander.backend
+            wb = (
+                make_backend(wname, self.spec, tc) if wname in ("scripted", *LLM_BACKENDS) else None
+            )
+            self.board = MixingBoard(self.spec, tc.mixing, backend=wb)
             try:  # the config's semantic shift (7.4.3), validated now rather than at the update
                 self.board.schedule_shift(
                     tc.shift.at_update, tc.shift.aliases, query=tc.shift.query
@@ -72,9 +74,7 @@ class CommanderService:
                     raise ValueError(f"no target {target!r} in world {self.spec.name!r}")
                 if self.board is not None:
                     self.board.set_alias(target, display)
-                set_alias = getattr(self.commander.backend, "set_alias", None)
-                if set_alias is not None:
-                    set_alias(target, display)
+                self.commander.backend.set_alias(target, display)
             except ValueError as exc:
                 self.ctx.count("rejected_aliases")
                 warn_once(log, ("commander", "alias", target), "alias %s -> %s refused: %s",
@@ -95,13 +95,9 @@ class CommanderService:
         out = self.board.on_update(update=int(msg.update), completion=completion,
                                    td_mean=list(msg.td_error_mean) or [0.0], td_var=td_var,
                                    mean_env_reward=float(msg.mean_episode_return))  # fmt: skip
-        for q in out.get("queries", []):  # every weight query lands in the recording
-            self.ctx.publish(topics.QUERY_LOG, pb.CommanderQueryLog(
-                kind=pb.CommanderQueryLog.KIND_WEIGHTS, backend=str(q.get("backend", "")),
-                prompt=q.get("prompt", ""), raw_reply=q.get("raw_reply", ""), error=q.get("error", ""),
-                cache_hit=bool(q.get("cache_hit")), attempt=int(q.get("attempt") or 0),
-                latency_s=float(q.get("latency_s") or 0.0),
-            ))  # fmt: skip
+        if self.board.backend is not None:  # every weight query lands in the recording
+            for rec in self.board.backend.drain_records():
+                self.ctx.publish(topics.QUERY_LOG, query_log_msg(rec))
         vec = out.get("weight_vector") or {}
         weights = [float(w) for w in self.board.weights]
         msg_out = pb.WeightVector(
@@ -157,9 +153,8 @@ class CommanderService:
         msg = codec.assignment_to_msg(ans, self.spec, run_id=self.cfg.run_id, sender=self.ctx.name,
                                       latency_s=latency, reasoning=self.commander.backend.name)  # fmt: skip
         self.ctx.publish(topics.ASSIGNMENT, msg, worker=worker)
-        drain = getattr(self.commander.backend, "drain_records", None)
-        if drain is not None:  # an LLM: one log entry per backend call, cache hit or fallback
-            for rec in drain():
+        if self.commander.backend.records_queries:  # an LLM: one entry per call, hit or fallback
+            for rec in self.commander.backend.drain_records():
                 self.ctx.publish(topics.QUERY_LOG, query_log_msg(rec, request_id=first_id))
         else:
             plan = {self.spec.options[int(o)].name for row in ans.options for o in row}
@@ -186,9 +181,7 @@ class CommanderService:
 
     def close(self) -> None:
         """Persist the LLM cache (when configured) and close the backend's client."""
-        close = getattr(self.commander.backend, "close", None)
-        if close is not None:
-            close()
+        self.commander.backend.close()
         if self.board is not None:
             self.board.close()
 
