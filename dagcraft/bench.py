@@ -118,14 +118,14 @@ def bench_train(
         "mode": cfg.mode,
         "seed": cfg.seed,
         "max_steps": max_steps,
-        "env_steps": trainer.worker.env_steps,
+        "env_steps": trainer.learner_driver.env_steps,
         "updates": trainer.learner.updates,
-        "steps_to_first_gold": trainer.worker.first_reach.get(goal) if goal else None,
+        "steps_to_first_gold": tr.first_reach.get(goal) if goal else None,
         "steps_to_gold90": tr.steps_to_goal90,
         "wall_s": round(wall, 1),
-        "env_steps_per_s": round(trainer.worker.env_steps / wall),
+        "env_steps_per_s": round(trainer.learner_driver.env_steps / wall),
         "update_s_fraction": round(sum(h["update_seconds"] for h in hist) / max(wall, 1e-9), 3),
-        "first_reach": {s: trainer.worker.first_reach.get(s) for s in trainer.spec.topo_order},
+        "first_reach": {s: tr.first_reach.get(s) for s in trainer.spec.topo_order},
         "final_completion": hist[-1]["completion"] if hist else {},
         "kl_early_stops": trainer.learner.kl_early_stops,
         "commander_queries": trainer.worker.controller.counters["queries"],
@@ -178,9 +178,10 @@ def bench_services(
         cfg.run_dir = str(Path(tmp) / "inproc")
         trainer = build_trainer(cfg)
         stamps = []
-        while trainer.worker.env_steps < max_steps:
+        while not trainer.learner_driver.done:
             trainer.step()
-            stamps.append((time.perf_counter(), trainer.worker.env_steps))
+            stamps.append((time.perf_counter(), trainer.learner_driver.env_steps))
+        trainer.learner_driver.finish()
         inproc = _rate(stamps)
         svc_cfg = ServiceConfig(config=config_path, run_id="bench", run_dir=str(Path(tmp) / "services"),
                                 sim_workers=sim_workers, total_steps=max_steps)  # fmt: skip

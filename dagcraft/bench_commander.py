@@ -27,32 +27,26 @@ THESIS_QUERIES = (12_752, 14_036)
 def record_requests(config: str, *, max_steps: int, out: Path, seed: int = 0) -> Path:
     """Train HRL + oracle to 90% Gold, saving every request batch the sims sent."""
     from dagcraft.config import load_config
-    from dagcraft.train import build_trainer
+    from dagcraft.train import train
 
     cfg = load_config(config)
     cfg.seed, cfg.total_steps, cfg.stop_at_gold_rate = seed, max_steps, 0.9
     cfg.commander.backend = "oracle"
     cfg.run_dir = str(out.parent / "train")
-    trainer = build_trainer(cfg)
     batches: list[dict] = []
-    inner = trainer.worker.answer
 
-    def tap(req):
-        batches.append({"bits": req.bits.copy(), "options": req.options.copy(),
-                        "triggers": req.triggers.copy()})  # fmt: skip
-        return inner(req)
+    def tap(topic, report, sender, parts) -> None:  # every inventory report the sims send
+        r = report.requests
+        batches.append({"bits": r.bits.copy(), "options": r.options.copy(),
+                        "triggers": r.triggers.copy()})  # fmt: skip
 
-    trainer.worker.answer = tap
-    gold = 0.0
-    while trainer.worker.env_steps < max_steps:
-        s = trainer.step()
-        gold = s["goal_success_rate"]
-        if trainer.tracker.full() and gold >= 0.9:
-            break
+    tap.wants = lambda topic: topic.name == "inventory"
+    trainer = train(cfg, progress=False, sinks=[tap])
+    gold = trainer.tracker.goal_rate()
     out.parent.mkdir(parents=True, exist_ok=True)
     sizes = np.array([len(b["bits"]) for b in batches])
     np.savez_compressed(
-        out, sizes=sizes, env_steps=trainer.worker.env_steps, gold=gold,
+        out, sizes=sizes, env_steps=trainer.learner_driver.env_steps, gold=gold,
         bits=np.concatenate([b["bits"] for b in batches]),
         options=np.concatenate([b["options"] for b in batches]),
         triggers=np.concatenate([b["triggers"] for b in batches]),
@@ -68,7 +62,8 @@ def requests_from_recording(path: str, spec) -> list[dict]:
     out = []
     for rec in read_messages(path):
         if rec.message_type == topics.INVENTORY.message:
-            out.append(codec.report_from_msg(decode(rec), spec))
+            r = codec.report_from_msg(decode(rec), spec).requests
+            out.append({"bits": r.bits, "options": r.options, "triggers": r.triggers})
     return out
 
 

@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", type=Path, default=None, help="override the run directory")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--deterministic", action="store_true",
+                   help="every message through the codec, one torch thread: the stats equal "
+                        "`dagcraft up --deterministic`'s update for update (slower)")  # fmt: skip
     _tensorboard_arg(p)
 
     p = sub.add_parser(
@@ -98,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "P+2, sim-i P+3+i; default 9100; 0: free ports; negative: none)")  # fmt: skip
     p.add_argument("--dashboard-port", type=int, default=None,
                    help="the monitor's dashboard (default 9180; negative: none)")  # fmt: skip
+    p.add_argument("--deterministic", action="store_true",
+                   help="sims on-policy, each report answered before the next step, one torch "
+                        "thread: the stats equal `dagcraft train --deterministic`'s (slower)")  # fmt: skip
     _tensorboard_arg(p)
 
     p = sub.add_parser("dashboard", help="the dashboard of a recording (an MCAP file)")
@@ -282,7 +288,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             cfg, metrics_host=args.metrics_host, metrics_port=args.metrics_port,
             dashboard_port=args.dashboard_port,
             tensorboard=str(args.tensorboard) if args.tensorboard else None,
-            zenoh_config=args.zenoh_config,
+            zenoh_config=args.zenoh_config, deterministic=args.deterministic,
         )  # fmt: skip
         return up(cfg, connect=args.connect, restart=args.restart)
 
@@ -327,10 +333,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         if args.total_steps is not None:
             cfg.total_steps = args.total_steps
         trainer = train(cfg, resume=args.resume, progress=not args.no_progress,
-                        tensorboard=args.tensorboard)  # fmt: skip
+                        tensorboard=args.tensorboard, deterministic=args.deterministic)  # fmt: skip
         s = trainer.history[-1] if trainer.history else None
         log.info("done: %d updates, %d env steps, %.0f s; checkpoint %s", trainer.learner.updates,
-                 trainer.worker.env_steps, trainer.wall_s, trainer.checkpoint_path)  # fmt: skip
+                 trainer.learner_driver.env_steps, trainer.wall_s, trainer.checkpoint_path)  # fmt: skip
         if s is not None:
             log.info("final completion: %s", {k: round(v, 3) for k, v in s["completion"].items()})
         return 0

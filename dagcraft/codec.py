@@ -1,5 +1,8 @@
-"""Conversions between the cores' data (rollouts, requests, answers, weights, stats) and the
-``dagcraft.v1`` protobuf messages. The services use these; the cores never import protobuf.
+"""Every message of dagcraft: conversions between the data that crosses roles
+(``dagcraft.contracts``, the rollout, the stats dict, the world spec) and the ``dagcraft.v1``
+protobuf messages. The Zenoh transport encodes and decodes through :func:`encode` /
+:func:`decode` (one entry per topic); the local transport records through the same encoders;
+the cores never import protobuf.
 
 Every ``*_from_msg`` validates what it reads (names, dtypes, shapes, ranges) and raises
 ``ValueError`` with what was wrong, so a service can reject a bad message and keep running.
@@ -9,12 +12,23 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Mapping
 from itertools import count
 
 import numpy as np
 import torch
 
+from dagcraft import topics
+from dagcraft.contracts import (
+    Answer,
+    Episodes,
+    Frames,
+    PolicyUpdate,
+    QueryRecord,
+    Report,
+    Requests,
+    Stop,
+    WeightUpdate,
+)
 from dagcraft.layout import state_from_raw
 from dagcraft.proto import pack_array, pb, unpack_array
 from dagcraft.rollout import Rollout
@@ -49,7 +63,11 @@ def rollout_to_msg(ro: Rollout, run_id: str, sender: str) -> pb.RolloutBatch:
         num_envs=ro.num_envs,
         num_steps=ro.num_steps,
         env_offset=ro.env_offset,
+        commander_queries=ro.commander_queries,
+        staleness_resets=ro.staleness_resets,
+        collect_seconds=ro.collect_s,
     )
+    msg.arrays.append(pack_array("first_gain", ro.first_gain.astype(np.int32, copy=False)))
     for k in _RAW:
         msg.arrays.append(pack_array(f"raw.{k}", ro.raw[k]))
     for k, dtype in (_PER_AGENT | _PER_ENV).items():
@@ -114,8 +132,13 @@ def rollout_from_msg(msg: pb.RolloutBatch, spec: WorldSpec) -> Rollout:
     for k, v in {**per_agent, **per_env}.items():
         if v.dtype.kind == "f" and not np.isfinite(v).all():
             raise ValueError(f"rollout: {k} has non-finite values")
-    n_ep = arrays.get("ep.final_bits", np.zeros(0)).shape[0]
-    episodes = {k: get(f"ep.{k}", (n_ep,), d) for k, d in _EPISODES.items()}
+    bits = arrays.get("ep.final_bits")
+    if bits is None or bits.ndim != 1:
+        raise ValueError("rollout: ep.final_bits must be a 1-d array")
+    episodes = {k: get(f"ep.{k}", (bits.shape[0],), d) for k, d in _EPISODES.items()}
+    first_gain = get("first_gain", (len(spec.items),), "int32")
+    if (first_gain < -1).any() or (first_gain >= t_len).any():
+        raise ValueError(f"rollout: first_gain outside [-1, {t_len})")
     return Rollout(
         state=state_from_raw(spec, raw),
         options=options,
@@ -125,76 +148,58 @@ def rollout_from_msg(msg: pb.RolloutBatch, spec: WorldSpec) -> Rollout:
         episodes=episodes,
         raw=raw,
         env_offset=int(msg.env_offset),
+        first_gain=first_gain,
+        commander_queries=int(msg.commander_queries),
+        staleness_resets=int(msg.staleness_resets),
+        collect_s=float(msg.collect_seconds) if np.isfinite(msg.collect_seconds) else 0.0,
         **per_agent,
         **per_env,
     )
 
 
-def concat_rollouts(parts: list[Rollout]) -> Rollout:
-    """Join shards of one update along the env axis (the learner waits for all of them)."""
-    if len(parts) == 1:
-        return parts[0]
-    parts = sorted(parts, key=lambda r: r.env_offset)
-    cat = {k: np.concatenate([getattr(p, k) for p in parts], axis=1)
-           for k in ("state", "options", "actions", "logp", "rewards", "env_rewards", "dones", "masks")}  # fmt: skip
-    episodes = {k: np.concatenate([p.episodes[k] + (p.env_offset if k == "env_id" else 0) for p in parts])
-                for k in parts[0].episodes}  # fmt: skip
-    raw = {k: np.concatenate([p.raw[k] for p in parts], axis=1) for k in parts[0].raw}
-    return Rollout(
-        **cat,
-        policy_version=min(p.policy_version for p in parts),
-        worker=-1,
-        episodes=episodes,
-        raw=raw,
-    )
-
-
 # ---- policy weights ---------------------------------------------------------------------------
-def policy_to_msg(
-    state_dict: Mapping[str, torch.Tensor], version: int, run_id: str, sender: str
-) -> pb.PolicyWeights:
+def policy_to_msg(update: PolicyUpdate, run_id: str, sender: str) -> pb.PolicyWeights:
     msg = pb.PolicyWeights(
-        header=header(run_id, sender), version=version, format="torch-state-dict/float32"
-    )
-    for name, tensor in state_dict.items():
+        header=header(run_id, sender), version=update.version, incarnation=update.incarnation,
+        format="torch-state-dict/float32",
+    )  # fmt: skip
+    for name, tensor in update.state_dict.items():
         msg.tensors.append(pack_array(name, tensor.detach().cpu().numpy()))
     return msg
 
 
-def policy_from_msg(
-    msg: pb.PolicyWeights, reference: Mapping[str, torch.Tensor]
-) -> dict[str, torch.Tensor]:
-    """Tensors of a PolicyWeights message, checked against the receiving actor's state dict."""
+def policy_from_msg(msg: pb.PolicyWeights) -> PolicyUpdate:
+    """The tensors of a PolicyWeights message (finite float32); the receiver checks names and
+    shapes against its own actor (``nets.check_state_dict``)."""
     out = {}
     for t in msg.tensors:
+        if t.name in out:
+            raise ValueError(f"policy: duplicate tensor {t.name!r}")
         a = unpack_array(t)
-        if t.name not in reference:
-            raise ValueError(f"policy: unexpected tensor {t.name!r}")
-        if tuple(reference[t.name].shape) != a.shape:
-            raise ValueError(
-                f"policy: {t.name} has shape {a.shape}, expected {tuple(reference[t.name].shape)}"
-            )
+        if a.dtype.kind != "f":
+            raise ValueError(f"policy: {t.name} is not floating point")
+        with np.errstate(over="ignore"):
+            a = a.astype(np.float32, copy=False)
         if not np.isfinite(a).all():
-            raise ValueError(f"policy: {t.name} has non-finite values")
-        out[t.name] = torch.from_numpy(a.astype(np.float32, copy=False))
-    missing = set(reference) - set(out)
-    if missing:
-        raise ValueError(f"policy: missing tensors {sorted(missing)}")
-    return out
+            raise ValueError(f"policy: {t.name} has non-finite float32 values")
+        out[t.name] = torch.from_numpy(a)
+    return PolicyUpdate(int(msg.version), out, int(msg.incarnation))
 
 
 # ---- commander traffic ------------------------------------------------------------------------
-def requests_to_msg(req, spec: WorldSpec, *, worker: int, env_offset: int, env_step: int,
-                    policy_version: int, run_id: str, sender: str) -> pb.InventoryReport:  # fmt: skip
+def requests_to_msg(
+    report: Report, spec: WorldSpec, *, run_id: str, sender: str
+) -> pb.InventoryReport:
+    req = report.requests
     inv = ((req.bits[:, None] >> np.arange(len(spec.items))) & 1).astype(np.uint32)
     return pb.InventoryReport(
         header=header(run_id, sender),
-        env_step=env_step,
-        policy_version=policy_version,
-        worker=worker,
+        env_step=report.env_step,
+        policy_version=report.policy_version,
+        worker=report.worker,
         n_agents=spec.n_agents,
         n_items=len(spec.items),
-        env_ids=(req.env_ids + env_offset).tolist(),
+        env_ids=req.env_ids.tolist(),
         request_ids=req.request_ids.tolist(),
         inventory=inv.reshape(-1).tolist(),
         options=req.options.reshape(-1).tolist(),
@@ -207,7 +212,7 @@ def requests_to_msg(req, spec: WorldSpec, *, worker: int, env_offset: int, env_s
 _MAX_TRIGGER = max(pb.Trigger.values())
 
 
-def report_from_msg(msg: pb.InventoryReport, spec: WorldSpec) -> dict[str, np.ndarray]:
+def report_from_msg(msg: pb.InventoryReport, spec: WorldSpec) -> Report:
     k, a, n_items = len(msg.env_ids), spec.n_agents, len(spec.items)
     if msg.n_agents != a or msg.n_items != n_items:
         raise ValueError(
@@ -228,40 +233,44 @@ def report_from_msg(msg: pb.InventoryReport, spec: WorldSpec) -> dict[str, np.nd
     triggers = np.array(msg.triggers, np.int64).reshape(k, a)
     if (triggers < 0).any() or (triggers > _MAX_TRIGGER).any():
         raise ValueError(f"report: trigger out of range [0, {_MAX_TRIGGER}]")
-    return {
-        "env_ids": np.array(msg.env_ids, np.int64),
-        "request_ids": np.array(msg.request_ids, np.uint64),
-        "bits": (inv << np.arange(n_items)).sum(axis=1),
-        "options": options,
-        "ages": np.array(msg.option_age, np.int64).reshape(k, a),
-        "triggers": triggers,
-    }
+    requests = Requests(
+        env_ids=np.array(msg.env_ids, np.int64),
+        request_ids=np.array(msg.request_ids, np.uint64),
+        bits=(inv << np.arange(n_items)).sum(axis=1),
+        options=options,
+        ages=np.array(msg.option_age, np.int64).reshape(k, a),
+        triggers=triggers,
+    )
+    return Report(int(msg.worker), requests, int(msg.env_step), int(msg.policy_version))
 
 
-def assignment_to_msg(answer, spec: WorldSpec, *, run_id: str, sender: str, latency_s: float = 0.0,
-                      reasoning: str = "") -> pb.OptionAssignment:  # fmt: skip
+def assignment_to_msg(
+    answer: Answer, spec: WorldSpec, *, run_id: str, sender: str
+) -> pb.OptionAssignment:
     return pb.OptionAssignment(
         header=header(run_id, sender),
         request_ids=[int(r) for r in answer.request_ids],
         env_ids=[int(e) for e in answer.env_ids],
         n_agents=spec.n_agents,
-        options=answer.options.reshape(-1).tolist(),
+        options=np.asarray(answer.options).reshape(-1).tolist(),
         sources=[int(s) for s in answer.sources],
-        reasoning=reasoning,
-        latency_s=latency_s,
+        reasoning=answer.reasoning,
+        latency_s=answer.latency_s,
     )
 
 
-def assignment_from_msg(
-    msg: pb.OptionAssignment, spec: WorldSpec
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def assignment_from_msg(msg: pb.OptionAssignment, spec: WorldSpec) -> Answer:
     k, a = len(msg.env_ids), spec.n_agents
     if len(msg.request_ids) != k or len(msg.options) != k * a or msg.n_agents != a:
         raise ValueError("assignment: request_ids/env_ids/options lengths disagree")
+    if len(msg.sources) not in (0, k):
+        raise ValueError("assignment: sources has the wrong length")
     options = np.array(msg.options, np.int64).reshape(k, a)
     if (options < -1).any() or (options >= len(spec.options)).any():
         raise ValueError("assignment: option out of range")
-    return np.array(msg.env_ids, np.int64), np.array(msg.request_ids, np.uint64), options
+    sources = np.array(msg.sources, np.int8) if msg.sources else np.zeros(k, np.int8)
+    return Answer(np.array(msg.env_ids, np.int64), np.array(msg.request_ids, np.uint64), options,
+                  sources, latency_s=float(msg.latency_s), reasoning=msg.reasoning)  # fmt: skip
 
 
 # ---- stats --------------------------------------------------------------------------------------
@@ -292,12 +301,38 @@ def stats_to_msg(s: dict, spec: WorldSpec, *, run_id: str, sender: str) -> pb.Tr
         episodes=s["episodes"],
         mean_episode_return=s["mean_episode_return"],
         policy_lag=float(s.get("policy_lag", 0)),
+        mean_env_reward=float(s.get("mean_env_reward", 0.0)),
+        commander_queries=int(s.get("llm_queries", 0)),
+        staleness_resets=int(s.get("staleness_resets", 0)),
+        rollout_seconds=float(s.get("rollout_seconds", 0.0)),
     )
 
 
-def episodes_to_msgs(ro: Rollout, spec: WorldSpec, *, worker: int) -> list[pb.EpisodeSummary]:
-    """One EpisodeSummary per episode that ended during the rollout."""
-    ep, goal = ro.episodes, spec.bits(spec.goal_subtasks)
+def stats_from_msg(msg: pb.TrainingStats, spec: WorldSpec) -> dict:
+    """What a TrainingStats message tells a role (the Mixing Board reads update, completion,
+    TD errors and the mean env reward), as the learner's stats dict has it."""
+    completion = dict(zip(msg.subtasks, msg.completion_rates, strict=False))
+    if len(msg.subtasks) != len(msg.completion_rates) or set(completion) != {
+        s.name for s in spec.subtasks
+    }:
+        raise ValueError(f"stats: subtasks {sorted(completion)} are not the world's")
+    values = [*msg.completion_rates, *msg.td_error_mean, *msg.td_error_var, msg.mean_env_reward]
+    if not np.isfinite(values).all():
+        raise ValueError("stats: non-finite completion, TD error or reward")
+    return {
+        "update": int(msg.update), "env_steps": int(msg.env_steps),
+        "policy_version": int(msg.policy_version), "completion": completion,
+        "goal_success_rate": float(msg.goal_success_rate),
+        "td_error_mean": [float(x) for x in msg.td_error_mean],
+        "td_error_var": [float(x) for x in msg.td_error_var],
+        "mean_env_reward": float(msg.mean_env_reward),
+        "mean_episode_return": float(msg.mean_episode_return),
+    }  # fmt: skip
+
+
+def episodes_to_msgs(batch: Episodes, spec: WorldSpec) -> list[pb.EpisodeSummary]:
+    """One EpisodeSummary per episode that ended during a rollout."""
+    ep, goal = batch.episodes, spec.bits(spec.goal_subtasks)
     out = []
     for i in range(len(ep["final_bits"])):
         bits = int(ep["final_bits"][i])
@@ -309,12 +344,144 @@ def episodes_to_msgs(ro: Rollout, spec: WorldSpec, *, worker: int) -> list[pb.Ep
         won = goal != 0 and (bits & goal) == goal
         over = bool(ep["game_over"][i])
         out.append(pb.EpisodeSummary(
-            worker=worker, env_id=int(ep["env_id"][i]) + ro.env_offset,
+            worker=batch.worker, env_id=int(ep["env_id"][i]) + batch.env_offset,
             episode_return=float(ep["final_return"][i]), length=int(ep["final_length"][i]),
             subtasks_reached=reached, terminated=won or over, truncated=not (won or over),
             game_over=over, gold=int(won),
         ))  # fmt: skip
     return out
+
+
+def frames_to_msgs(f: Frames, spec: WorldSpec) -> list[pb.Frame]:
+    """Env 0 of the shard, every step of the rollout, from the rollout's raw state."""
+    raw = f.raw
+    crossing = 1 << spec.item_index[spec.crossing_item] if spec.crossing_item else 0
+    out = []
+    for t in range(f.dones.shape[0]):
+        bits = int(raw["bits"][t, 0])
+        out.append(pb.Frame(
+            env_id=f.env_offset, step=int(raw["t"][t, 0]),
+            agent_x=raw["x"][t, 0].tolist(), agent_y=raw["y"][t, 0].tolist(),
+            agent_hp=[int(h) for h in raw["hp"][t, 0]],
+            enemy_x=[int(raw["ex"][t, 0])], enemy_y=[int(raw["ey"][t, 0])],
+            enemy_hp=[int(raw["ehp"][t, 0])], enemy_alive=[bool(raw["ehp"][t, 0] > 0)],
+            inventory=[bits >> i & 1 for i in range(len(spec.items))],
+            options=f.options[t, 0].tolist(), reward=float(f.env_rewards[t, 0]),
+            done=bool(f.dones[t, 0]), bridge_built=bool(bits & crossing) if crossing else True,
+        ))  # fmt: skip
+    return out
+
+
+# ---- the world, the Mixing Board's weights, the query log, control ------------------------------
+def world_to_msg(spec: WorldSpec) -> pb.WorldSpec:
+    return pb.WorldSpec(
+        name=spec.name, source_yaml=spec.source_yaml, sha256=spec.sha256, width=spec.width,
+        height=spec.height, n_agents=spec.n_agents, items=list(spec.items),
+        options=[o.name for o in spec.options], episode_length=spec.episode_length,
+    )  # fmt: skip
+
+
+def weights_to_msg(w: WeightUpdate, *, run_id: str, sender: str) -> pb.WeightVector:
+    return pb.WeightVector(
+        header=header(run_id, sender), intervention_id=w.intervention_id, update=w.update,
+        subtasks=list(w.subtasks), raw_logits=list(w.raw_logits),
+        softmax_weights=list(w.softmax_weights), ema_weights=list(w.ema_weights),
+        reasoning=w.reasoning, trigger=w.trigger, rolled_back=w.rolled_back,
+        budget_k=round(w.budget_k), shaping_lambda=float(w.shaping_lambda),
+    )  # fmt: skip
+
+
+def weights_from_msg(msg: pb.WeightVector, spec: WorldSpec) -> WeightUpdate:
+    n = len(spec.targets)
+    w = list(msg.ema_weights)
+    if len(w) != n or not all(np.isfinite(w)) or min(w) < 0:
+        raise ValueError(f"weights: {len(w)} weights (want {n} finite, >= 0)")
+    if not 0.0 <= msg.shaping_lambda <= 1.0:
+        raise ValueError(f"weights: lambda {msg.shaping_lambda} outside [0, 1]")
+    return WeightUpdate(
+        update=int(msg.update), subtasks=list(msg.subtasks), ema_weights=w,
+        shaping_lambda=float(msg.shaping_lambda), budget_k=float(msg.budget_k),
+        intervention_id=int(msg.intervention_id), raw_logits=list(msg.raw_logits),
+        softmax_weights=list(msg.softmax_weights), reasoning=msg.reasoning, trigger=msg.trigger,
+        rolled_back=msg.rolled_back,
+    )  # fmt: skip
+
+
+_KINDS = {
+    "assignment": pb.CommanderQueryLog.KIND_ASSIGNMENT,
+    "repair": pb.CommanderQueryLog.KIND_REPAIR,
+    "weights": pb.CommanderQueryLog.KIND_WEIGHTS,
+}
+
+
+def query_log_to_msg(
+    rec: QueryRecord, *, run_id: str = "", sender: str = ""
+) -> pb.CommanderQueryLog:
+    """A query record as the CommanderQueryLog message that the recording keeps."""
+    return pb.CommanderQueryLog(
+        header=header(run_id, sender), request_id=rec.request_id, kind=_KINDS.get(rec.kind, 0),
+        backend=rec.backend, model=rec.model, prompt=rec.prompt, raw_reply=rec.raw_reply,
+        parsed_json=rec.parsed_json, latency_s=rec.latency_s, cache_hit=rec.cache_hit,
+        error=rec.error, attempt=rec.attempt, fallback=rec.fallback, repaired=rec.repaired,
+        reasoning=rec.reasoning, n_envs_served=rec.n_envs_served, n_states=rec.n_states,
+    )  # fmt: skip
+
+
+def stop_to_msg(stop: Stop, *, run_id: str, sender: str, token: str = "") -> pb.Control:
+    return pb.Control(header=header(run_id, sender), command=pb.Control.COMMAND_STOP,
+                      reason=stop.reason, token=token)  # fmt: skip
+
+
+# ---- one entry per topic: what the transports call ---------------------------------------------
+def encode(topic: topics.Topic, data, spec: WorldSpec, *, run_id: str, sender: str) -> list:
+    """The message(s) of ``data`` published on ``topic`` (a list: an episode batch or a
+    rollout's frames are several messages)."""
+    kw = {"run_id": run_id, "sender": sender}
+    name = topic.name
+    if name == "rollout":
+        return [rollout_to_msg(data, run_id, sender)]
+    if name == "policy":
+        return [policy_to_msg(data, run_id, sender)]
+    if name == "inventory":
+        return [requests_to_msg(data, spec, **kw)]
+    if name == "assignment":
+        return [assignment_to_msg(data, spec, **kw)]
+    if name == "stats":
+        return [stats_to_msg(data, spec, **kw)]
+    if name == "weights":
+        return [weights_to_msg(data, **kw)]
+    if name == "query_log":
+        return [query_log_to_msg(data, **kw)]
+    if name == "world":
+        msg = world_to_msg(data)
+        msg.header.CopyFrom(header(run_id, sender))
+        return [msg]
+    if name in ("episode", "frame"):
+        msgs = episodes_to_msgs(data, spec) if name == "episode" else frames_to_msgs(data, spec)
+        for m in msgs:
+            m.header.CopyFrom(header(run_id, sender))
+        return msgs
+    if name == "control":
+        return [stop_to_msg(data, **kw)]
+    raise ValueError(f"no encoder for topic {name!r}")
+
+
+def decode(topic: topics.Topic, msg, spec: WorldSpec):
+    """The data a role receives on ``topic`` (ValueError when the message is not usable)."""
+    name = topic.name
+    if name == "rollout":
+        return rollout_from_msg(msg, spec)
+    if name == "policy":
+        return policy_from_msg(msg)
+    if name == "inventory":
+        return report_from_msg(msg, spec)
+    if name == "assignment":
+        return assignment_from_msg(msg, spec)
+    if name == "stats":
+        return stats_from_msg(msg, spec)
+    if name == "weights":
+        return weights_from_msg(msg, spec)
+    raise ValueError(f"no decoder for topic {name!r}")
 
 
 def sender_name(service: str, worker: int | None = None) -> str:

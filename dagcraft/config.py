@@ -15,6 +15,10 @@ from typing import Any
 from dagcraft.world import WorldSpec
 from dagcraft.yamlpos import ConfigError, Located, build_dataclass, load_file, load_text
 
+CHECKPOINT = "checkpoint.pt"
+"""The run directory's one checkpoint file (the learner's part; in process the sims' and the
+commander's too)."""
+
 
 @dataclass(frozen=True)
 class MixingConfig:
@@ -305,6 +309,9 @@ class TrainConfig:
              "must be 'schema', 'object' or 'none'"),
             (self.commander.timeout_s > 0, "commander.timeout_s", "must be > 0"),
             (self.enemy_mode in (None, "dynamic", "static"), "enemy_mode", "must be dynamic or static"),
+            (self.mode != "hrl" or self.commander.backend not in ("none", "scripted"),
+             "commander.backend", "mode 'hrl' needs a commander that decides options (oracle, "
+             "fake or an LLM backend); 'scripted' answers the Mixing Board only"),
         ]  # fmt: skip
         for ok, key, msg in checks:
             if not ok:

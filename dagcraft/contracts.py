@@ -125,6 +125,7 @@ class PolicyUpdate:
 
     version: int
     state_dict: dict[str, Any]  # name -> torch tensor (a copy: the learner keeps training)
+    incarnation: int = 0  # random id of the learner's run of the process: a new one restarted
 
 
 @dataclass

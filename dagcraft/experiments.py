@@ -16,12 +16,12 @@ the seeds, the run mode and an env-step budget::
 Every seed records an MCAP file, because ``dagcraft report`` reads nothing else:
 
 * ``run: services`` goes through :func:`dagcraft.launch.up`; the monitor records the bus.
-* ``run: in-process`` trains with :func:`dagcraft.train.train` (the fast path, which also
-  honours ``stop_at_gold_rate`` and the ``shift:`` section) and writes the messages the services
-  would publish (world, training stats, weight vectors, episode summaries, inventory reports,
-  assignments, commander query logs) on the same keys, through the monitor's own
-  :class:`~dagcraft.services.monitor.recorder.SegmentedRecorder`. Rollouts, frames and policy
-  weights are left out: the report needs none of them and they are 90% of a recording's size.
+* ``run: in-process`` trains with :func:`dagcraft.train.train`: the same role drivers on the
+  local transport, whose :class:`~dagcraft.transport.RecordingSink` writes the messages they
+  publish (world, training stats, weight vectors, episode summaries, inventory reports,
+  assignments, commander query logs, heartbeats, the final Stop) on the services' keys through
+  the monitor's recorder. Rollouts, frames and policy weights are left out: the report needs
+  none of them and they are 90% of a recording's size.
 
 LLM commander settings (backends ``hf``, ``ollama``, ``openai``) are being added to
 ``CommanderConfig`` elsewhere; until the training config accepts them, such an experiment still
@@ -42,9 +42,7 @@ from typing import Any
 
 import yaml
 
-from dagcraft import codec, topics
 from dagcraft.config import CommanderConfig, TrainConfig, config_from_text
-from dagcraft.proto import pb
 from dagcraft.yamlpos import ConfigError, load_file
 
 log = logging.getLogger("dagcraft.experiments")
@@ -216,108 +214,6 @@ def find_experiment(name: str, directory: str | Path | None = None) -> Experimen
     return load_experiment(path)
 
 
-# ---- in-process recording ------------------------------------------------------------------------
-class InProcessRecording:
-    """Records an in-process run through the monitor's recorder, on the keys and with the
-    message types the services publish, so one report reads both kinds of run alike."""
-
-    def __init__(self, run_dir: Path, run_id: str, metadata: dict[str, str]):
-        from dagcraft.services.monitor.recorder import SegmentedRecorder
-
-        self.run_id = run_id
-        self.recorder = SegmentedRecorder(".", run_id, directory=run_dir, metadata=metadata)
-        self.spec = None
-
-    def write(self, topic: topics.Topic, msg, sender: str, **parts) -> None:
-        if not msg.HasField("header"):
-            msg.header.CopyFrom(codec.header(self.run_id, sender))
-        self.recorder.write(
-            topic.key(self.run_id, **parts), topic.message, msg.SerializeToString(),
-            publish_time_ns=msg.header.stamp_ns,
-        )  # fmt: skip
-
-    def attach(self, trainer) -> None:
-        """Hook into a wired trainer (``train(setup=...)``): world first, then the commander
-        traffic and the episodes of every rollout as they happen."""
-        spec = self.spec = trainer.spec
-        self.write(topics.WORLD, pb.WorldSpec(
-            name=spec.name, source_yaml=spec.source_yaml, sha256=spec.sha256, width=spec.width,
-            height=spec.height, n_agents=spec.n_agents, items=list(spec.items),
-            options=[o.name for o in spec.options], episode_length=spec.episode_length,
-        ), "learner-0")  # fmt: skip
-        worker = trainer.worker
-        if trainer.commander is not None:
-            worker.answer = self._answerer(trainer)
-        collect = worker.collect
-
-        def recorded_collect(*args, **kwargs):
-            ro = collect(*args, **kwargs)
-            for ep in codec.episodes_to_msgs(ro, spec, worker=0):
-                self.write(topics.EPISODE, ep, "sim-0", worker=0)
-            return ro
-
-        worker.collect = recorded_collect
-
-    def _answerer(self, trainer):
-        from dagcraft.services.commander.service import query_log_msg
-
-        commander, worker, spec = trainer.commander, trainer.worker, trainer.spec
-
-        def answer(req):
-            self.write(topics.INVENTORY, codec.requests_to_msg(
-                req, spec, worker=0, env_offset=0, env_step=worker.env_steps,
-                policy_version=worker.policy_version, run_id=self.run_id, sender="sim-0",
-            ), "sim-0", worker=0)  # fmt: skip
-            t0 = time.perf_counter()
-            ans = commander.answer(
-                req.env_ids, req.request_ids, req.bits, req.options, req.triggers, req.ages
-            )
-            latency = time.perf_counter() - t0
-            self.write(topics.ASSIGNMENT, codec.assignment_to_msg(
-                ans, spec, run_id=self.run_id, sender="commander-0", latency_s=latency,
-                reasoning=commander.backend.name,
-            ), "commander-0", worker=0)  # fmt: skip
-            first_id = int(req.request_ids[0]) if len(req.request_ids) else 0
-            if commander.backend.records_queries:  # an LLM: one entry per call, hit or fallback
-                for rec in commander.backend.drain_records():
-                    self.write(topics.QUERY_LOG, query_log_msg(rec, first_id), "commander-0")
-            else:
-                self.write(topics.QUERY_LOG, pb.CommanderQueryLog(
-                    request_id=first_id, kind=pb.CommanderQueryLog.KIND_ASSIGNMENT,
-                    backend=commander.backend.name, latency_s=latency,
-                    n_envs_served=len(ans.env_ids), n_states=int(ans.n_states),
-                ), "commander-0")  # fmt: skip
-            return ans.env_ids, ans.request_ids, ans.options
-
-        return answer
-
-    def on_update(self, trainer, stats: dict) -> None:
-        """After each update: the training stats, and in mode mixing the weight vector in force
-        from the next update (what the commander service publishes)."""
-        msg = codec.stats_to_msg(stats, trainer.spec, run_id=self.run_id, sender="learner-0")
-        self.write(topics.STATS, msg, "learner-0")
-        mix = stats.get("mixing")
-        if mix is None:
-            return
-        from dagcraft.services.commander.service import query_log_msg
-
-        if trainer.board.backend is not None:
-            for rec in trainer.board.backend.drain_records():
-                self.write(topics.QUERY_LOG, query_log_msg(rec), "commander-0")
-        vec = mix.get("weight_vector") or {}
-        self.write(topics.WEIGHTS, pb.WeightVector(
-            intervention_id=int(vec.get("intervention_id", 0)), update=int(stats["update"]) + 1,
-            subtasks=list(mix["subtasks"]), raw_logits=vec.get("raw_logits", []),
-            softmax_weights=vec.get("softmax_weights", []), ema_weights=list(mix["weights"]),
-            reasoning=vec.get("reasoning", ""), trigger=vec.get("trigger", ""),
-            rolled_back=bool(vec.get("rolled_back", False)), budget_k=round(mix["budget_k"]),
-            shaping_lambda=float(mix["lambda"]),
-        ), "commander-0")  # fmt: skip
-
-    def close(self) -> None:
-        self.recorder.close()
-
-
 # ---- running ---------------------------------------------------------------------------------------
 @dataclass
 class SeedRun:
@@ -363,15 +259,17 @@ def run_seed(exp: Experiment, seed: int, out: Path, *, overwrite: bool = False,
         result = SeedRun(exp.name, seed, run_dir, [], time.perf_counter() - t0)
     else:
         from dagcraft.train import train
+        from dagcraft.transport import RecordingSink
+        from dagcraft.world import load_world
 
-        rec = InProcessRecording(run_dir, run_id, {"experiment": exp.name, "seed": str(seed),
-                                                   "run": exp.run})  # fmt: skip
+        rec = RecordingSink(load_world(cfg.world), run_dir, run_id,
+                            metadata={"experiment": exp.name, "seed": str(seed), "run": exp.run})  # fmt: skip
         try:
-            trainer = train(cfg, progress=progress, setup=rec.attach, callback=rec.on_update)
+            trainer = train(cfg, progress=progress, sinks=[rec])
         finally:
             rec.close()
         result = SeedRun(exp.name, seed, run_dir, [], time.perf_counter() - t0,
-                         env_steps=trainer.worker.env_steps, updates=trainer.learner.updates)  # fmt: skip
+                         env_steps=trainer.learner_driver.env_steps, updates=trainer.learner.updates)  # fmt: skip
     result.recordings = sorted(run_dir.glob("*.mcap"))
     (run_dir / "run.json").write_text(json.dumps({
         "experiment": exp.name, "seed": seed, "run": exp.run, "wall_s": result.wall_s,

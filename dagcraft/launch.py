@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 from dagcraft import topics
 from dagcraft.bus import Bus, Router
+from dagcraft.config import CHECKPOINT
 from dagcraft.proto import pb
 from dagcraft.service import TOKEN_ENV, ServiceConfig, control_token, open_bus
 
@@ -48,6 +49,8 @@ def members(cfg: ServiceConfig) -> list[Member]:
     if cfg.learner_threads is not None:
         common += ["--learner-threads", str(cfg.learner_threads)]
     common += ["--metrics-host", cfg.metrics_host]
+    if cfg.deterministic:
+        common.append("--deterministic")
     if cfg.zenoh_config:  # a template: each service opens its own client-{service}.json5
         common += ["--zenoh-config", cfg.zenoh_config]
     monitor = [*common, *_port_arg("--dashboard-port", cfg.dashboard_port)]
@@ -187,7 +190,7 @@ def _restarted(m: Member, cfg: ServiceConfig) -> Member:
     """How a crashed service comes back: the learner resumes from its checkpoint when it has
     one (same policy version line; the sims fetch the current weights it republishes), the
     others start as they did (a monitor opens the next MCAP segment by itself)."""
-    ckpt = cfg.directory / "learner-checkpoint.pt"
+    ckpt = cfg.directory / CHECKPOINT
     if m.name == "learner" and "--resume" not in m.args and ckpt.exists():
         return dataclasses.replace(m, args=[*m.args, "--resume"])
     return m

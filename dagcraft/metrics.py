@@ -411,12 +411,6 @@ def tensorboard_scalars(stats: Mapping[str, Any]) -> dict[str, float]:
         out[f"completion/{name}"] = rate
     for agent, v in enumerate(stats["td_error_var"]):
         out[f"td_error/variance_agent_{agent}"] = v
-    mixing = stats.get("mixing")
-    if mixing:  # the Mixing Board's weights in force (in-process mixing runs)
-        for name, w in mixing.get("weights_by_target", {}).items():
-            out[f"mixing/weight_{name}"] = w
-        if "lambda" in mixing:
-            out["mixing/shaping_lambda"] = mixing["lambda"]
     return {k: float(v) for k, v in out.items() if v is not None and np.isfinite(float(v))}
 
 
@@ -434,6 +428,13 @@ class TensorBoardLogger:
         step = int(stats["env_steps"])
         for tag, value in tensorboard_scalars(stats).items():
             self.writer.add_scalar(tag, value, step)
+        self.writer.flush()
+
+    def log_weights(self, w, env_steps: int) -> None:
+        """The Mixing Board's weights in force (a ``WeightUpdate``) and lambda_t."""
+        for name, value in zip(w.subtasks, w.ema_weights, strict=False):
+            self.writer.add_scalar(f"mixing/weight_{name}", float(value), int(env_steps))
+        self.writer.add_scalar("mixing/shaping_lambda", float(w.shaping_lambda), int(env_steps))
         self.writer.flush()
 
     def close(self) -> None:

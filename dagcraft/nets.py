@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 import torch
 from torch import nn
@@ -63,3 +65,19 @@ def sample(logp: torch.Tensor, generator: torch.Generator | None = None) -> torc
     torch.distributions.Categorical on small batches)."""
     u = torch.rand(logp.shape, generator=generator).clamp_(1e-10, 1.0)
     return torch.argmax(logp - torch.log(-torch.log(u)), dim=-1)
+
+
+def check_state_dict(
+    state: Mapping[str, torch.Tensor], reference: Mapping[str, torch.Tensor]
+) -> None:
+    """ValueError unless ``state`` has exactly ``reference``'s tensor names and shapes."""
+    for name, t in state.items():
+        if name not in reference:
+            raise ValueError(f"policy: unexpected tensor {name!r}")
+        if tuple(reference[name].shape) != tuple(t.shape):
+            raise ValueError(
+                f"policy: {name} has shape {tuple(t.shape)}, expected {tuple(reference[name].shape)}"
+            )
+    missing = set(reference) - set(state)
+    if missing:
+        raise ValueError(f"policy: missing tensors {sorted(missing)}")

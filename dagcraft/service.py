@@ -69,6 +69,10 @@ class ServiceConfig:
     """Monitor: the dashboard's port: None = 9180, 0 = a free port, negative = no dashboard."""
     tensorboard: str | None = None
     """Learner: also write the training statistics as TensorBoard event files to this folder."""
+    deterministic: bool = False
+    """A run that is a function of its config and seed only: sims strictly on-policy (lag 0)
+    and each report answered before the next env step, one torch thread per process. Slower;
+    the stats equal an in-process ``dagcraft train --deterministic`` run's, update for update."""
     zenoh_config: str | None = None
     """Zenoh config file (JSON5) to open the bus from instead of connecting to ``connect``
     (multi-host: TLS + user/password, ``deploy/zenoh/secure/client-<user>.json5``); default
@@ -248,6 +252,17 @@ class ServiceContext:
         self.close()
 
 
+class Service:
+    """What a service shell is: built by ``factory(cfg, ctx)``, then :meth:`run` until the
+    context's stop, then :meth:`close`."""
+
+    def run(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release what the service holds (default: nothing)."""
+
+
 def run_service(name: str, cfg: ServiceConfig, factory, stop: threading.Event | None = None,
                 **ctx_kwargs) -> int:  # fmt: skip
     """The body of every service's ``main``: open the context, build the service with
@@ -261,9 +276,7 @@ def run_service(name: str, cfg: ServiceConfig, factory, stop: threading.Event | 
         try:
             svc.run()
         finally:
-            close = getattr(svc, "close", None)
-            if close is not None:
-                close()
+            svc.close()
     return 0
 
 

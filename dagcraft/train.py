@@ -1,14 +1,18 @@
-"""In-process training: the one place the sim worker, the commander and the learner are wired
-together for the fast path (``dagcraft train``). The services wire the same parts over the bus.
+"""In-process training (``dagcraft train``): the three role drivers (sim, commander, learner) on
+one :class:`~dagcraft.transport.LocalTransport`, stepped in turn. The services run the very
+same drivers over Zenoh (``dagcraft up``); only the transport and the loop around them differ.
+
+One update: the sim collects a rollout (its requests answered by the commander as they are
+made) and publishes it; the learner updates and publishes the policy and the stats; the
+commander (Mixing runs) turns the stats into the weights the sim applies at the next rollout.
+``deterministic=True`` sends every message through the codec (what Zenoh would deliver) and
+uses one torch thread, so the run equals ``dagcraft up --deterministic`` update for update.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
-import os
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -16,147 +20,112 @@ from typing import Any
 import numpy as np
 import torch
 
-from dagcraft.config import LLM_BACKENDS, TrainConfig
-from dagcraft.services.commander.core import Commander, make_backend
-from dagcraft.services.learner.mappo import MAPPOLearner
-from dagcraft.services.learner.progress import EpisodeTracker, finish_stats
-from dagcraft.services.sim.worker import SimWorker
+from dagcraft.config import TrainConfig
+from dagcraft.proto import pb
+from dagcraft.services.commander.driver import CommanderDriver
+from dagcraft.services.learner.driver import LearnerDriver
+from dagcraft.services.sim.driver import SimDriver
+from dagcraft.transport import LocalTransport, RecordingSink
+from dagcraft.wiring import connect
 from dagcraft.world import WorldSpec, load_world
-from dagcraft.yamlpos import ConfigError
 
 log = logging.getLogger("dagcraft.train")
+
+ROLES = ("commander", "learner", "sim-0")
 
 
 @dataclasses.dataclass
 class Trainer:
-    """The components of an in-process run, wired."""
+    """An in-process run: its drivers on one local transport."""
 
     cfg: TrainConfig
     spec: WorldSpec
-    learner: MAPPOLearner
-    worker: SimWorker
-    commander: Commander | None
-    tracker: EpisodeTracker
-    run_dir: Path
-    history: list[dict] = dataclasses.field(default_factory=list)
-    wall_s: float = 0.0
-    board: Any = None  # the Mixing Board (mode "mixing"): weights and lambda_t after each update
+    transport: LocalTransport
+    sim: SimDriver
+    learner_driver: LearnerDriver
+    commander_driver: CommanderDriver
+
+    # what the run's parts are, for callers that look inside
+    @property
+    def learner(self):
+        return self.learner_driver.learner
+
+    @property
+    def worker(self):
+        return self.sim.worker
+
+    @property
+    def commander(self):
+        return self.commander_driver.commander
+
+    @property
+    def board(self):
+        return self.commander_driver.board
+
+    @property
+    def tracker(self):
+        return self.learner_driver.tracker
+
+    @property
+    def history(self) -> list[dict]:
+        return self.learner_driver.history
+
+    @property
+    def run_dir(self) -> Path:
+        return self.learner_driver.run_dir
 
     @property
     def checkpoint_path(self) -> Path:
-        return self.run_dir / "checkpoint.pt"
+        return self.learner_driver.checkpoint_path
 
-    def save(self) -> Path:
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        tmp = self.checkpoint_path.with_suffix(".tmp")
-        torch.save(
-            {
-                "config": dataclasses.asdict(self.cfg),
-                "learner": self.learner.state_dict(),
-                "worker": self.worker.state_dict(),
-                "tracker": self.tracker.state_dict(),
-                "commander": dict(self.commander.counters) if self.commander else {},
-                "wall_s": self.wall_s,
-                "history_len": len(self.history),
-            },
-            tmp,
-        )
-        os.replace(tmp, self.checkpoint_path)  # atomic: a crash never leaves half a checkpoint
-        return self.checkpoint_path
-
-    def load(self, path: Path | None = None) -> None:
-        state = torch.load(path or self.checkpoint_path, weights_only=False)
-        self.learner.load_state_dict(state["learner"])
-        self.worker.load_state_dict(state["worker"])
-        self.tracker.load_state_dict(state["tracker"])
-        if self.commander is not None:
-            self.commander.counters.update(state["commander"])
-        self.wall_s = state["wall_s"]
-
-    def _mixing_update(self, stats: dict, ro) -> dict:
-        """After a PPO update: the Mixing Board sees the stats; its weights and lambda_t reach the
-        planner and the shaping at this update boundary (thesis 5.7)."""
-        real = ro.masks
-        out = self.board.on_update(
-            update=stats["update"],
-            completion=stats["completion"],
-            td_mean=[float(x) for x in stats["td_error_mean"]],
-            td_var=float(np.mean(stats["td_error_var"])),
-            mean_env_reward=float(ro.env_rewards[real].mean()) if real.any() else 0.0,
-        )
-        self.worker.set_weights(np.asarray(self.board.weights))
-        self.worker.shaping_lambda = float(out["lambda"])
-        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in out.items()}
+    @property
+    def wall_s(self) -> float:
+        return self.learner_driver.wall_s
 
     def step(self) -> dict[str, Any]:
-        """One update: collect a rollout, train on it, gather the statistics."""
-        t0 = time.perf_counter()
-        ro = self.worker.collect()
-        t1 = time.perf_counter()
-        stats = self.learner.update(ro)
-        self.worker.policy_version = self.learner.version
-        for name, step in self.worker.first_reach.items():
-            self.tracker.first_reach.setdefault(name, step)
-        dt = time.perf_counter() - t0
-        self.wall_s += dt
-        finish_stats(stats, self.tracker, ro, self.worker.env_steps, dt, self.wall_s)
-        if self.board is not None:
-            stats["mixing"] = self._mixing_update(stats, ro)
-        stats.update(
-            rollout_seconds=t1 - t0,
-            llm_queries=self.worker.controller.counters["queries"],
-            staleness_resets=self.worker.controller.counters["stale"],
-        )
-        if self.commander is not None and self.commander.backend.counters:
-            stats["commander"] = dict(self.commander.backend.counters)  # LLM calls, not requests
-        self.history.append(stats)
+        """One update: the sim's rollout, then the learner's update on it."""
+        self.sim.step()
+        stats = self.learner_driver.step(block=False)
+        assert stats is not None, "the learner had no rollout to train on"
         return stats
 
+    def save(self) -> Path:
+        return self.learner_driver.save()
 
-def build_trainer(cfg: TrainConfig, spec: WorldSpec | None = None) -> Trainer:
+    def extra_state(self) -> dict:
+        """What the in-process checkpoint holds besides the learner's part."""
+        return {"sims": {0: self.sim.state_dict()}, "commander": self.commander_driver.state_dict()}
+
+    def restore(self, state: dict) -> None:
+        """The sims' envs and the commander from a checkpoint (a services checkpoint has only
+        the learner's part: the envs then start afresh)."""
+        if "sims" in state:
+            self.sim.load_state_dict(state["sims"][0])
+        if "commander" in state:
+            self.commander_driver.load_state_dict(state["commander"])
+
+
+def build_trainer(cfg: TrainConfig, spec: WorldSpec | None = None, *, sinks=(),
+                  deterministic: bool = False, tensorboard: str | Path | None = None,
+                  resume: bool = False, backend=None) -> Trainer:  # fmt: skip
+    """Wire the drivers on a local transport and start the learner (from the run's checkpoint
+    when ``resume``). ``sinks`` see every message (recordings, taps); ``backend`` replaces the
+    configured commander backend (tests)."""
     cfg.validate()
     spec = spec or load_world(cfg.world)
-    torch.set_num_threads(cfg.ppo.torch_threads)
-    obs_mode = "mixing" if cfg.mode == "mixing" else "hrl"
-    learner = MAPPOLearner(spec, cfg.ppo, obs_mode=obs_mode, seed=cfg.seed)
-    worker = SimWorker(spec, cfg, actor=learner.actor)  # in process: acts with the learner's actor
-    commander = None
-    if cfg.mode == "hrl" and cfg.commander.backend != "none":
-        commander = Commander(spec, make_backend(cfg.commander.backend, spec, cfg))
-        worker.answer = _direct_answer(commander)
-    board = None
-    if cfg.mode == "mixing":
-        from dagcraft.services.commander.mixing import MixingBoard
-
-        name = cfg.commander.backend
-        backend = make_backend(name, spec, cfg) if name in ("scripted", *LLM_BACKENDS) else None
-        board = MixingBoard(spec, cfg.mixing, backend=backend)
-        try:
-            board.schedule_shift(cfg.shift.at_update, cfg.shift.aliases, query=cfg.shift.query)
-        except ValueError as exc:  # a typo fails now, not 500 updates into the run
-            raise ConfigError(f"config: shift: {exc}") from None
-        worker.set_weights(np.asarray(board.weights))
+    torch.set_num_threads(1 if deterministic else cfg.ppo.torch_threads)
     run_dir = Path(cfg.run_dir or Path("runs") / cfg.name)
-    tracker = EpisodeTracker(spec, cfg.stats_window)
-    return Trainer(cfg, spec, learner, worker, commander, tracker, run_dir, board=board)
-
-
-def _direct_answer(commander: Commander):
-    def answer(req):
-        ans = commander.answer(
-            req.env_ids, req.request_ids, req.bits, req.options, req.triggers, req.ages
-        )
-        return ans.env_ids, ans.request_ids, ans.options
-
-    return answer
-
-
-def summary_line(s: dict, spec: WorldSpec) -> str:
-    comp = " ".join(f"{name[:4]}:{s['completion'][name]:.0%}" for name in spec.topo_order)
-    return (
-        f"upd {s['update']:4d} | steps {s['env_steps'] / 1e6:6.2f}M | {s['env_steps_per_s'] / 1e3:5.1f}k sps | "
-        f"{comp} | kl {s['approx_kl_max']:.4f}{' STOP' if s['early_stop'] else ''}"
-    )
+    transport = LocalTransport(spec, cfg.name, roundtrip=deterministic, sinks=list(sinks))
+    sim = SimDriver(spec, cfg, transport, max_policy_lag=0)
+    commander = CommanderDriver(spec, cfg, transport, backend=backend, inline=True)
+    learner = LearnerDriver(spec, cfg, transport, run_dir=run_dir, tensorboard=tensorboard)
+    trainer = Trainer(cfg, spec, transport, sim, learner, commander)
+    learner.extra_state = trainer.extra_state
+    connect(transport, sims=[sim], learner=learner, commander=commander)
+    state = learner.start(resume=resume)
+    if state is not None:
+        trainer.restore(state)
+    return trainer
 
 
 def train(
@@ -166,93 +135,84 @@ def train(
     progress: bool = True,
     max_updates: int | None = None,
     callback: Callable[[Trainer, dict], bool | None] | None = None,
-    setup: Callable[[Trainer], None] | None = None,
     tensorboard: str | Path | None = None,
+    sinks=(),
+    deterministic: bool = False,
 ) -> Trainer:
-    """Train until ``cfg.total_steps`` env steps (or ``max_updates``, or the callback returns
-    True). Writes ``stats.jsonl`` and checkpoints under the run directory. ``setup`` sees the
-    wired trainer before the first update (the experiment runner hooks its MCAP recording in).
-    ``tensorboard``: also write every update's statistics as TensorBoard scalars there."""
-    trainer = build_trainer(cfg)
-    if setup is not None:
-        setup(trainer)
-    if resume:
-        if not trainer.checkpoint_path.exists():
-            raise FileNotFoundError(f"--resume: no checkpoint at {trainer.checkpoint_path}")
-        trainer.load()
-        log.info("resumed from %s at update %d (policy version %d, %d env steps)",
-                 trainer.checkpoint_path, trainer.learner.updates, trainer.learner.version,
-                 trainer.worker.env_steps)  # fmt: skip
-    trainer.run_dir.mkdir(parents=True, exist_ok=True)
-    stats_file = (trainer.run_dir / "stats.jsonl").open("a" if resume else "w")
-    board = None
-    if tensorboard is not None:
-        from dagcraft.metrics import TensorBoardLogger
-
-        board = TensorBoardLogger(tensorboard)
+    """Train until the run is over (``cfg.total_steps`` env steps or ``stop_at_gold_rate``),
+    ``max_updates``, or the callback returns True. Writes ``stats.jsonl`` and the checkpoint
+    under the run directory; ``sinks`` (e.g. a :class:`RecordingSink`) see every message."""
+    trainer = build_trainer(cfg, sinks=sinks, deterministic=deterministic, tensorboard=tensorboard,
+                            resume=resume)  # fmt: skip
+    learner = trainer.learner_driver
+    _heartbeats(trainer, pb.Heartbeat.STATE_RUNNING)
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.total_steps, initial=trainer.worker.env_steps, unit="step", unit_scale=True,
+        bar = tqdm(total=cfg.total_steps, initial=learner.env_steps, unit="step", unit_scale=True,
                    dynamic_ncols=True, leave=False)  # fmt: skip
     done_updates = 0
     try:
-        while trainer.worker.env_steps < cfg.total_steps:
-            before = trainer.worker.env_steps
+        while not learner.done:
+            before = learner.env_steps
             s = trainer.step()
             done_updates += 1
-            stats_file.write(json.dumps(s) + "\n")
-            if board is not None:
-                board.log(s)
             if bar is not None:
-                bar.update(trainer.worker.env_steps - before)
-            if s["update"] % cfg.log_every == 0:
-                log.info("%s", summary_line(s, trainer.spec))
-            if cfg.checkpoint_every and s["update"] % cfg.checkpoint_every == 0:
-                trainer.save()
-            if (
-                cfg.stop_at_gold_rate is not None
-                and trainer.tracker.full()
-                and s["goal_success_rate"] >= cfg.stop_at_gold_rate
-            ):
-                break
+                bar.update(learner.env_steps - before)
             if callback is not None and callback(trainer, s):
                 break
             if max_updates is not None and done_updates >= max_updates:
                 break
     finally:
-        stats_file.close()
-        if board is not None:
-            board.close()
         if bar is not None:
             bar.close()
-    trainer.save()
-    if trainer.commander is not None:  # an LLM backend persists its cache
-        trainer.commander.backend.close()
-    if trainer.board is not None:
-        trainer.board.close()
+        learner.finish()
+        _heartbeats(trainer, pb.Heartbeat.STATE_STOPPING)
+        trainer.commander_driver.close()  # an LLM backend persists its cache
     return trainer
+
+
+def _heartbeats(trainer: Trainer, state: int) -> None:
+    """A heartbeat per role into each recording (the services' recordings have them too)."""
+    from dagcraft import topics
+    from dagcraft.codec import header
+
+    counters = {"commander": trainer.commander_driver.counters, "learner": trainer.learner_driver.counters,
+                "sim-0": trainer.sim.counters}  # fmt: skip
+    for sink in trainer.transport.sinks:
+        if not isinstance(sink, RecordingSink):
+            continue
+        for role in ROLES:
+            msg = pb.Heartbeat(header=header(sink.run_id, role), service=role, state=state,
+                               counters={k: int(v) for k, v in counters[role].items()})  # fmt: skip
+            sink.write(topics.HEARTBEAT.key(sink.run_id, service=role), msg)
 
 
 def evaluate(trainer: Trainer, episodes: int = 1000, seed: int = 12345) -> dict[str, Any]:
     """Freeze the policy and run ``episodes`` fresh episodes, one per env, so that short
     (successful) episodes are not over-counted; returns the goal rate and per-subtask completion."""
     cfg = dataclasses.replace(trainer.cfg, num_envs=episodes, seed=seed)
-    worker = SimWorker(trainer.spec, cfg, actor=trainer.learner.actor, seed=seed)
+    spec = trainer.spec
+    transport = LocalTransport(spec)
+    sim = SimDriver(spec, cfg, transport, max_policy_lag=0)
+    sim.worker.load_policy(trainer.learner.actor.state_dict(), trainer.learner.version)
     if trainer.commander is not None:  # a commander of its own: the run's counters stay the run's
-        worker.answer = _direct_answer(Commander(trainer.spec, trainer.commander.backend))
+        commander = CommanderDriver(
+            spec, cfg, transport, backend=trainer.commander.backend, inline=True
+        )
+        connect(transport, sims=[sim], commander=commander)
     if trainer.board is not None:  # the Mixing Board's current weights pick the goals
-        worker.set_weights(np.asarray(trainer.board.weights))
+        sim.worker.set_weights(np.asarray(trainer.board.weights))
     first = np.full(episodes, -1, np.int64)
     while (first < 0).any():
-        ro = worker.collect(num_steps=64)
+        ro = sim.worker.collect(num_steps=64)
         # episodes are listed in (step, env) order of completion
         order = np.concatenate([np.flatnonzero(ro.dones[t]) for t in range(ro.num_steps)])
         for env, bits in zip(order, ro.episodes["final_bits"], strict=True):
             if first[env] < 0:
                 first[env] = bits
-    spec, goal = trainer.spec, trainer.tracker.goal_bit
+    goal = trainer.tracker.goal_bit
     rates = {
         s.name: float(((first >> spec.item_index[s.produces]) & 1).mean()) for s in spec.subtasks
     }
@@ -260,4 +220,20 @@ def evaluate(trainer: Trainer, episodes: int = 1000, seed: int = 12345) -> dict[
         "episodes": episodes,
         "goal_rate": float(((first & goal) == goal).mean()),
         "completion": rates,
+    }
+
+
+def run_summary(trainer: Trainer, wall_s: float | None = None) -> dict[str, Any]:
+    """The headline numbers of a finished run (what ``dagcraft train`` prints at the end)."""
+    tr, spec = trainer.tracker, trainer.spec
+    goal = spec.goal_subtasks[0] if spec.goal_subtasks else None
+    wall = trainer.wall_s if wall_s is None else wall_s
+    return {
+        "updates": trainer.learner.updates,
+        "env_steps": trainer.learner_driver.env_steps,
+        "goal": goal,
+        "steps_to_first_goal": tr.first_reach.get(goal) if goal else None,
+        "steps_to_goal90": tr.steps_to_goal90,
+        "wall_s": round(wall, 1),
+        "env_steps_per_s": round(trainer.learner_driver.env_steps / wall) if wall > 0 else None,
     }

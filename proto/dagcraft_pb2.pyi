@@ -205,7 +205,7 @@ class WeightVector(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., intervention_id: _Optional[int] = ..., update: _Optional[int] = ..., subtasks: _Optional[_Iterable[str]] = ..., raw_logits: _Optional[_Iterable[float]] = ..., softmax_weights: _Optional[_Iterable[float]] = ..., ema_weights: _Optional[_Iterable[float]] = ..., reasoning: _Optional[str] = ..., trigger: _Optional[str] = ..., rolled_back: _Optional[bool] = ..., budget_k: _Optional[int] = ..., shaping_lambda: _Optional[float] = ...) -> None: ...
 
 class TrainingStats(_message.Message):
-    __slots__ = ("header", "update", "env_steps", "policy_version", "subtasks", "completion_rates", "goal_success_rate", "td_error_mean", "td_error_var", "approx_kl_max", "approx_kl_mean", "early_stop", "kl_early_stops_total", "policy_loss", "value_loss", "entropy", "explained_variance", "clipfrac", "env_steps_per_s", "update_seconds", "wall_s", "episodes", "mean_episode_return", "policy_lag")
+    __slots__ = ("header", "update", "env_steps", "policy_version", "subtasks", "completion_rates", "goal_success_rate", "td_error_mean", "td_error_var", "approx_kl_max", "approx_kl_mean", "early_stop", "kl_early_stops_total", "policy_loss", "value_loss", "entropy", "explained_variance", "clipfrac", "env_steps_per_s", "update_seconds", "wall_s", "episodes", "mean_episode_return", "policy_lag", "mean_env_reward", "commander_queries", "staleness_resets", "rollout_seconds")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     UPDATE_FIELD_NUMBER: _ClassVar[int]
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
@@ -230,6 +230,10 @@ class TrainingStats(_message.Message):
     EPISODES_FIELD_NUMBER: _ClassVar[int]
     MEAN_EPISODE_RETURN_FIELD_NUMBER: _ClassVar[int]
     POLICY_LAG_FIELD_NUMBER: _ClassVar[int]
+    MEAN_ENV_REWARD_FIELD_NUMBER: _ClassVar[int]
+    COMMANDER_QUERIES_FIELD_NUMBER: _ClassVar[int]
+    STALENESS_RESETS_FIELD_NUMBER: _ClassVar[int]
+    ROLLOUT_SECONDS_FIELD_NUMBER: _ClassVar[int]
     header: Header
     update: int
     env_steps: int
@@ -254,22 +258,28 @@ class TrainingStats(_message.Message):
     episodes: int
     mean_episode_return: float
     policy_lag: float
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., update: _Optional[int] = ..., env_steps: _Optional[int] = ..., policy_version: _Optional[int] = ..., subtasks: _Optional[_Iterable[str]] = ..., completion_rates: _Optional[_Iterable[float]] = ..., goal_success_rate: _Optional[float] = ..., td_error_mean: _Optional[_Iterable[float]] = ..., td_error_var: _Optional[_Iterable[float]] = ..., approx_kl_max: _Optional[float] = ..., approx_kl_mean: _Optional[float] = ..., early_stop: _Optional[bool] = ..., kl_early_stops_total: _Optional[int] = ..., policy_loss: _Optional[float] = ..., value_loss: _Optional[float] = ..., entropy: _Optional[float] = ..., explained_variance: _Optional[float] = ..., clipfrac: _Optional[float] = ..., env_steps_per_s: _Optional[float] = ..., update_seconds: _Optional[float] = ..., wall_s: _Optional[float] = ..., episodes: _Optional[int] = ..., mean_episode_return: _Optional[float] = ..., policy_lag: _Optional[float] = ...) -> None: ...
+    mean_env_reward: float
+    commander_queries: int
+    staleness_resets: int
+    rollout_seconds: float
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., update: _Optional[int] = ..., env_steps: _Optional[int] = ..., policy_version: _Optional[int] = ..., subtasks: _Optional[_Iterable[str]] = ..., completion_rates: _Optional[_Iterable[float]] = ..., goal_success_rate: _Optional[float] = ..., td_error_mean: _Optional[_Iterable[float]] = ..., td_error_var: _Optional[_Iterable[float]] = ..., approx_kl_max: _Optional[float] = ..., approx_kl_mean: _Optional[float] = ..., early_stop: _Optional[bool] = ..., kl_early_stops_total: _Optional[int] = ..., policy_loss: _Optional[float] = ..., value_loss: _Optional[float] = ..., entropy: _Optional[float] = ..., explained_variance: _Optional[float] = ..., clipfrac: _Optional[float] = ..., env_steps_per_s: _Optional[float] = ..., update_seconds: _Optional[float] = ..., wall_s: _Optional[float] = ..., episodes: _Optional[int] = ..., mean_episode_return: _Optional[float] = ..., policy_lag: _Optional[float] = ..., mean_env_reward: _Optional[float] = ..., commander_queries: _Optional[int] = ..., staleness_resets: _Optional[int] = ..., rollout_seconds: _Optional[float] = ...) -> None: ...
 
 class PolicyWeights(_message.Message):
-    __slots__ = ("header", "version", "tensors", "format")
+    __slots__ = ("header", "version", "tensors", "format", "incarnation")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     TENSORS_FIELD_NUMBER: _ClassVar[int]
     FORMAT_FIELD_NUMBER: _ClassVar[int]
+    INCARNATION_FIELD_NUMBER: _ClassVar[int]
     header: Header
     version: int
     tensors: _containers.RepeatedCompositeFieldContainer[Array]
     format: str
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., version: _Optional[int] = ..., tensors: _Optional[_Iterable[_Union[Array, _Mapping]]] = ..., format: _Optional[str] = ...) -> None: ...
+    incarnation: int
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., version: _Optional[int] = ..., tensors: _Optional[_Iterable[_Union[Array, _Mapping]]] = ..., format: _Optional[str] = ..., incarnation: _Optional[int] = ...) -> None: ...
 
 class RolloutBatch(_message.Message):
-    __slots__ = ("header", "worker", "policy_version", "num_envs", "num_steps", "env_offset", "arrays", "episodes")
+    __slots__ = ("header", "worker", "policy_version", "num_envs", "num_steps", "env_offset", "arrays", "episodes", "commander_queries", "staleness_resets", "collect_seconds")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     WORKER_FIELD_NUMBER: _ClassVar[int]
     POLICY_VERSION_FIELD_NUMBER: _ClassVar[int]
@@ -278,6 +288,9 @@ class RolloutBatch(_message.Message):
     ENV_OFFSET_FIELD_NUMBER: _ClassVar[int]
     ARRAYS_FIELD_NUMBER: _ClassVar[int]
     EPISODES_FIELD_NUMBER: _ClassVar[int]
+    COMMANDER_QUERIES_FIELD_NUMBER: _ClassVar[int]
+    STALENESS_RESETS_FIELD_NUMBER: _ClassVar[int]
+    COLLECT_SECONDS_FIELD_NUMBER: _ClassVar[int]
     header: Header
     worker: int
     policy_version: int
@@ -286,7 +299,10 @@ class RolloutBatch(_message.Message):
     env_offset: int
     arrays: _containers.RepeatedCompositeFieldContainer[Array]
     episodes: _containers.RepeatedCompositeFieldContainer[EpisodeSummary]
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., worker: _Optional[int] = ..., policy_version: _Optional[int] = ..., num_envs: _Optional[int] = ..., num_steps: _Optional[int] = ..., env_offset: _Optional[int] = ..., arrays: _Optional[_Iterable[_Union[Array, _Mapping]]] = ..., episodes: _Optional[_Iterable[_Union[EpisodeSummary, _Mapping]]] = ...) -> None: ...
+    commander_queries: int
+    staleness_resets: int
+    collect_seconds: float
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., worker: _Optional[int] = ..., policy_version: _Optional[int] = ..., num_envs: _Optional[int] = ..., num_steps: _Optional[int] = ..., env_offset: _Optional[int] = ..., arrays: _Optional[_Iterable[_Union[Array, _Mapping]]] = ..., episodes: _Optional[_Iterable[_Union[EpisodeSummary, _Mapping]]] = ..., commander_queries: _Optional[int] = ..., staleness_resets: _Optional[int] = ..., collect_seconds: _Optional[float] = ...) -> None: ...
 
 class EpisodeSummary(_message.Message):
     __slots__ = ("header", "worker", "env_id", "episode_return", "length", "subtasks_reached", "terminated", "truncated", "game_over", "gold")

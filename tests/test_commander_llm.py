@@ -336,7 +336,7 @@ def test_make_backend_builds_llm_backends_from_the_config():
 def test_training_goes_on_while_the_backend_flaps(tmp_path):
     """A backend that fails, recovers, fails again: every update runs (fallbacks answer while it
     is down), the breaker opens on the failures and closes again on recovery."""
-    from dagcraft.train import _direct_answer, build_trainer
+    from dagcraft.train import build_trainer
 
     calls = []
 
@@ -349,11 +349,9 @@ def test_training_goes_on_while_the_backend_flaps(tmp_path):
     cfg = TrainConfig(num_envs=16, num_steps=64, run_dir=str(tmp_path), log_every=1000)
     cfg.hrl.stale_steps, cfg.hrl.cooldown = 10, 2
     cfg.ppo.torch_threads = 1
-    trainer = build_trainer(cfg)
     settings = LLMSettings(breaker_failures=2, breaker_cooldown_s=0.0, cache_size=0)
     backend = LLMBackend(SPEC, ScriptedClient(flapping), settings)
-    trainer.commander = Commander(SPEC, backend)
-    trainer.worker.answer = _direct_answer(trainer.commander)
+    trainer = build_trainer(cfg, backend=backend)
     for _ in range(4):
         trainer.step()
     assert trainer.learner.updates == 4 and trainer.worker.env_steps > 0

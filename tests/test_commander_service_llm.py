@@ -74,7 +74,14 @@ def _service(tmp_path, text: str):
     path = tmp_path / "c.yaml"
     path.write_text(text)
     bus = SimpleNamespace(subscribe=lambda *a, **k: None)
-    ctx = SimpleNamespace(bus=bus, key=lambda topic, **p: topic.name, control_handlers=[])
+    ctx = SimpleNamespace(
+        bus=bus,
+        key=lambda topic, **p: topic.name,
+        control_handlers=[],
+        counters={},
+        cfg=ServiceConfig(config=str(path)),
+        name="commander",
+    )
     return CommanderService(ServiceConfig(config=str(path)), ctx)
 
 
@@ -83,7 +90,7 @@ def test_the_commander_service_schedules_the_configs_semantic_shift(tmp_path):
 
     svc = _service(tmp_path, "mode: mixing\ncommander: {backend: scripted}\n"
                    "shift: {at_update: 500, aliases: {workbench: Furnace}, query: true}\n")  # fmt: skip
-    assert svc.board._shift == (500, {"workbench": "Furnace"}, True)
+    assert svc.driver.board._shift == (500, {"workbench": "Furnace"}, True)
     with pytest.raises(ConfigError, match="unknown target 'workbenh'"):
         _service(tmp_path, "mode: mixing\ncommander: {backend: scripted}\n"
                  "shift: {at_update: 5, aliases: {workbenh: Furnace}}\n")  # fmt: skip

@@ -139,17 +139,13 @@ def test_disk_full_on_checkpoint_keeps_the_last_good_one(tmp_path: Path, monkeyp
     checkpoint is intact (it is replaced only once the new file is complete)."""
     import torch
 
-    from dagcraft.service import ServiceConfig
-    from dagcraft.services.learner.service import LearnerService
+    from dagcraft.config import TrainConfig
+    from dagcraft.services.learner.driver import LearnerDriver
+    from dagcraft.transport import LocalTransport
+    from dagcraft.world import load_world
 
-    class Ctx:  # the learner's constructor needs only a bus to subscribe on
-        class bus:
-            @staticmethod
-            def subscribe(*args, **kwargs):
-                return None
-
-    cfg = ServiceConfig(run_dir=str(tmp_path))
-    svc = LearnerService(cfg, Ctx())
+    spec = load_world()
+    svc = LearnerDriver(spec, TrainConfig(), LocalTransport(spec), run_dir=tmp_path)
     svc.env_steps = 123
     svc.save()
     good = svc.checkpoint_path.read_bytes()

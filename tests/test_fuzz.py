@@ -39,7 +39,10 @@ from hypothesis import strategies as st
 
 from dagcraft import codec
 from dagcraft.config import TrainConfig, config_from_text
+from dagcraft.contracts import PolicyUpdate, Report
+from dagcraft.nets import check_state_dict
 from dagcraft.proto import ALLOWED_DTYPES, pack_array, pb, unpack_array
+from dagcraft.rollout import concat_rollouts
 from dagcraft.services.commander.core import Commander, OracleBackend
 from dagcraft.services.sim.worker import SimWorker
 from dagcraft.world import default_world_path, load_world, parse_world_text
@@ -92,10 +95,9 @@ def _make_samples():
     ro = worker.collect()
     ro.env_offset = 0
     rollout = codec.rollout_to_msg(ro, "fuzz", "sim-0")
-    policy = codec.policy_to_msg(worker.actor.state_dict(), 3, "fuzz", "learner")
+    policy = codec.policy_to_msg(PolicyUpdate(3, worker.actor.state_dict()), "fuzz", "learner")
     req = next(r for r in requests if len(r.env_ids))
-    report = codec.requests_to_msg(req, SPEC, worker=0, env_offset=0, env_step=1,
-                                   policy_version=0, run_id="fuzz", sender="sim-0")  # fmt: skip
+    report = codec.requests_to_msg(Report(0, req, env_step=1), SPEC, run_id="fuzz", sender="sim-0")
     ans = commander.answer(req.env_ids, req.request_ids, req.bits, req.options, req.triggers,
                            req.ages)  # fmt: skip
     assignment = codec.assignment_to_msg(ans, SPEC, run_id="fuzz", sender="commander")
@@ -114,27 +116,28 @@ COMMANDER = Commander(SPEC, OracleBackend(SPEC))
 def _consume_rollout(msg: pb.RolloutBatch) -> None:
     ro = codec.rollout_from_msg(msg, SPEC)
     # what the learner does with it next: concatenate, count, rebuild observations
-    ro = codec.concat_rollouts([ro])
+    ro = concat_rollouts([ro])
     assert ro.state.shape[:2] == (ro.num_steps + 1, ro.num_envs)
     assert np.isfinite(ro.state).all()
     ro.real_steps()
 
 
 def _consume_policy(msg: pb.PolicyWeights) -> None:
-    weights = codec.policy_from_msg(msg, ACTOR_STATE)
-    WORKER.actor.load_state_dict(weights)  # what the sim does with it
+    weights = codec.policy_from_msg(msg).state_dict
+    check_state_dict(weights, ACTOR_STATE)  # what the sim does with it
+    WORKER.actor.load_state_dict(weights)
     WORKER.actor.load_state_dict(ACTOR_STATE)
 
 
 def _consume_report(msg: pb.InventoryReport) -> None:
-    r = codec.report_from_msg(msg, SPEC)
-    ans = COMMANDER.answer(r["env_ids"], r["request_ids"], r["bits"], r["options"],
-                           r["triggers"], r["ages"])  # fmt: skip
+    r = codec.report_from_msg(msg, SPEC).requests
+    ans = COMMANDER.answer(r.env_ids, r.request_ids, r.bits, r.options, r.triggers, r.ages)
     codec.assignment_to_msg(ans, SPEC, run_id="fuzz", sender="commander")
 
 
 def _consume_assignment(msg: pb.OptionAssignment) -> None:
-    env_ids, request_ids, options = codec.assignment_from_msg(msg, SPEC)
+    a = codec.assignment_from_msg(msg, SPEC)
+    env_ids, request_ids, options = a.env_ids, a.request_ids, a.options
     # the sim's filter, then its option controller
     ok = (env_ids >= 0) & (env_ids < WORKER.sim.num_envs)
     WORKER.controller.apply(env_ids[ok], request_ids[ok], options[ok])

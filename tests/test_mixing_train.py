@@ -74,11 +74,25 @@ def test_mixing_run_uses_goal_observations_and_shaping(mixing_trainer):
     assert np.abs(shaped).max() <= tr.cfg.mixing.pbrs_scale * 2.0  # |gamma Phi' - Phi| <= ~1.85
 
 
-def test_mixing_weights_reach_the_planner_at_the_update_boundary(mixing_trainer):
-    tr = mixing_trainer
+def test_mixing_weights_reach_the_planner_at_the_update_boundary(tmp_path):
+    cfg = load_config(CONFIGS / "mixing_scripted.yaml")
+    cfg.num_envs, cfg.num_steps, cfg.run_dir = 16, 32, str(tmp_path)
+    cfg.ppo.num_epochs = 2
+    published = []
+
+    def tap(topic, data, sender, parts):
+        published.append(data)
+
+    tap.wants = lambda topic: topic.name == "weights"
+    tr = build_trainer(cfg, sinks=[tap])
     s = tr.step()
-    assert "mixing" in s
-    assert sum(s["mixing"]["weights"]) == pytest.approx(tr.board.K)
+    (vec,) = published  # one weight vector per update, for the next one
+    assert vec.update == s["update"] + 1 and vec.ema_weights == tr.board.weights.tolist()
+    assert sum(vec.ema_weights) == pytest.approx(tr.board.K)
+    tr.step()  # the sim took them at the boundary
+    expected = GoalPlanner(SPEC).set_weights(np.array(vec.ema_weights))
+    assert np.array_equal(tr.worker.planner.table, expected)
+    assert tr.worker.shaping_lambda == vec.shaping_lambda
     new = np.zeros(len(SPEC.targets))
     new[SPEC.target_index["stone"]] = 7.0
     tr.board.weights = new  # as an applied intervention would leave them
@@ -173,7 +187,7 @@ def test_alias_control_message_renames_a_target_for_the_mixing_board(tmp_path):
             ops.publish(key, bad)
             ok = pb.Control(command=pb.Control.COMMAND_ALIAS, aliases={"workbench": "Zylorg"})
             ops.publish(key, ok)
-            assert wait_for(lambda: svc.board.aliases.get("workbench") == "Zylorg", 5.0)
+            assert wait_for(lambda: svc.driver.board.aliases.get("workbench") == "Zylorg", 5.0)
             assert ctx.counters.get("rejected_aliases") == 1
             assert not ctx.stop.is_set()
 

@@ -182,6 +182,10 @@ def sample_messages() -> dict[str, Message]:
             episodes=96,
             mean_episode_return=7.75,
             policy_lag=1.5,
+            mean_env_reward=0.0625,
+            commander_queries=812,
+            staleness_resets=37,
+            rollout_seconds=0.5,
         ),
         "dagcraft.v1.PolicyWeights": pb.PolicyWeights(
             header=header(),
@@ -192,6 +196,7 @@ def sample_messages() -> dict[str, Message]:
                 pack_array("step", np.asarray(121, dtype=np.int64)),
             ],
             format="torch state_dict; model=MAPPO-v1",
+            incarnation=(1 << 62) + 12345,
         ),
         "dagcraft.v1.RolloutBatch": pb.RolloutBatch(
             header=header(),
@@ -209,6 +214,9 @@ def sample_messages() -> dict[str, Message]:
                 pack_array("options", RNG.integers(-1, 5, (8, 4, 2)).astype(np.int8)),
             ],
             episodes=[episode(384, truncated=False), episode(386, terminated=False)],
+            commander_queries=96,
+            staleness_resets=11,
+            collect_seconds=0.375,
         ),
         "dagcraft.v1.EpisodeSummary": episode(),
         "dagcraft.v1.Frame": pb.Frame(

@@ -214,7 +214,7 @@ def test_in_process_run_with_a_fake_commander(fake_run: FakeRun, spec) -> None:
     updates = len(rec.msgs(topics.STATS))
     assert updates >= TOTAL // BATCH
     assert (fake_run.run_dir / "stats.jsonl").read_text().count("\n") == updates
-    assert (fake_run.run_dir / "learner-checkpoint.pt").is_file()
+    assert (fake_run.run_dir / "checkpoint.pt").is_file()
 
     # the fake backend was asked, and its answers (the oracle's plan) went out as assignments
     assert fake_run.backend.calls

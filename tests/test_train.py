@@ -24,10 +24,10 @@ STATS_KEYS = {
     "explained_variance", "td_error_mean", "td_error_var", "update_seconds", "samples",
     "env_steps", "episodes", "completion", "goal_success_rate", "mean_episode_return",
     "env_steps_per_s", "rollout_seconds", "policy_lag", "wall_s", "llm_queries",
-    "staleness_resets",
+    "staleness_resets", "mean_env_reward", "time",
 }  # fmt: skip
 # keys that depend on the wall clock, not on the computation
-TIMING_KEYS = {"update_seconds", "env_steps_per_s", "rollout_seconds", "wall_s"}
+TIMING_KEYS = {"update_seconds", "env_steps_per_s", "rollout_seconds", "wall_s", "time"}
 
 
 def small(name: str, run_dir: Path) -> TrainConfig:
@@ -76,7 +76,7 @@ def test_smoke_run_writes_stats(runs, name):
         assert s["epochs_run"] in (1, 2)
     assert [s["update"] for s in stats] == [1, 2, 3]
     assert [s["policy_version"] for s in stats] == [1, 2, 3]
-    assert trainer.learner.version == UPDATES == trainer.worker.policy_version
+    assert trainer.learner.version == UPDATES == trainer.sim.newest_policy_version  # next acts
     assert (Path(cfg.run_dir) / "checkpoint.pt").exists()
     steps = [0] + [s["env_steps"] for s in stats]
     deltas = [b - a for a, b in itertools.pairwise(steps)]
@@ -101,8 +101,7 @@ def test_hrl_run_asks_the_oracle(runs):
 
 def test_sparse_run_never_queries_the_commander(runs):
     _, trainer, stats = runs["sparse"]
-    assert trainer.commander is None
-    assert trainer.worker.answer is None
+    assert trainer.commander is None and trainer.commander_driver.backend is None
     assert all(s["llm_queries"] == 0 and s["staleness_resets"] == 0 for s in stats)
     assert trainer.worker.controller.counters["queries"] == 0
     assert (trainer.worker.sim.options == trainer.spec.idle_index).all()

@@ -78,3 +78,11 @@ def finish_stats(stats: dict, tracker: EpisodeTracker, ro: Rollout, env_steps: i
         wall_s=wall_s,
     )
     return stats
+
+
+def summary_line(s: dict, spec: WorldSpec) -> str:
+    comp = " ".join(f"{name[:4]}:{s['completion'][name]:.0%}" for name in spec.topo_order)
+    return (
+        f"upd {s['update']:4d} | steps {s['env_steps'] / 1e6:6.2f}M | {s['env_steps_per_s'] / 1e3:5.1f}k sps | "
+        f"{comp} | kl {s['approx_kl_max']:.4f}{' STOP' if s['early_stop'] else ''}"
+    )

@@ -23,7 +23,7 @@ import time
 from dagcraft import topics
 from dagcraft.bus import warn_once
 from dagcraft.proto import MESSAGE_TYPES, pb
-from dagcraft.service import ServiceConfig, ServiceContext, run_service, service_entry
+from dagcraft.service import Service, ServiceConfig, ServiceContext, run_service, service_entry
 from dagcraft.services.monitor.recorder import SegmentedRecorder
 
 log = logging.getLogger("dagcraft.monitor")
@@ -32,7 +32,7 @@ SILENT_AFTER_S = 5.0
 RETRY_S = 10.0  # after a disk error, seconds between attempts to open a new segment
 
 
-class MonitorService:
+class MonitorService(Service):
     def __init__(self, cfg: ServiceConfig, ctx: ServiceContext):
         self.cfg, self.ctx = cfg, ctx
         self.recorder = SegmentedRecorder(

@@ -8,6 +8,7 @@ a compact ``Rollout``. It never touches the optimizer; the learner never touches
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -40,7 +41,7 @@ class SimWorker:
         obs_dim = spec.obs_dim_mixing if self.mixing else spec.obs_dim_hrl
         self.actor = actor or Actor(obs_dim, N_ACTIONS, cfg.ppo.actor_hidden, cfg.ppo.activation)
         self.planner = GoalPlanner(spec) if self.mixing else None
-        self.shaping_lambda = 1.0  # lambda_t of eq. 25, set by the Mixing Board each update
+        self.shaping_lambda = cfg.mixing.lambda_init  # lambda_t of eq. 25, set each update
         self.policy_version = 0
         self.gen = torch.Generator().manual_seed(seed)
         h = cfg.hrl
@@ -60,8 +61,6 @@ class SimWorker:
         # that arrived meanwhile (and blocks briefly when nothing can step)
         self.poll: Callable[[bool], None] | None = None
         self.env_steps = 0
-        self.seen_bits = 0  # every item ever gained, for first-reach step counts
-        self.first_reach: dict[str, int] = {}
 
     # ---- policy ------------------------------------------------------------------------------
     def load_policy(self, state_dict: dict, version: int) -> None:
@@ -110,6 +109,9 @@ class SimWorker:
         masks = np.empty((t_len, n), bool)
         finals: dict[str, list] = {"bits": [], "ret": [], "len": [], "over": [], "env": []}
         obs_t = torch.from_numpy(sim.obs)  # a view: refreshed in place by every sim step
+        first_gain = np.full(len(spec.items), -1, np.int32)
+        seen = 0  # items gained so far in this rollout
+        t0 = time.perf_counter()
         for t in range(t_len):
             if self.poll is not None:
                 self.poll(self.hrl and bool(ctrl.pending.all()))
@@ -136,9 +138,10 @@ class SimWorker:
             env_rewards[t] = sim.rewards
             dones[t] = done
             masks[t] = True if active is None else active
-            gained = int(np.bitwise_or.reduce(sim.gained))
-            if gained & ~self.seen_bits:
-                self._note_first(gained, self.env_steps + int(masks[: t + 1].sum()))
+            gained = int(np.bitwise_or.reduce(sim.gained)) & ~seen
+            if gained:
+                seen |= gained
+                first_gain[[i for i in range(len(first_gain)) if gained >> i & 1]] = t
             if len(sim.done_ids):
                 finals["bits"].append(sim.final_bits)
                 finals["ret"].append(sim.final_return)
@@ -190,15 +193,11 @@ class SimWorker:
                 "game_over": _cat(finals["over"], bool),
                 "env_id": _cat(finals["env"], np.int64),
             },
+            first_gain=first_gain, commander_queries=ctrl.counters["queries"],
+            staleness_resets=ctrl.counters["stale"], collect_s=time.perf_counter() - t0,
         )  # fmt: skip
         self.env_steps += ro.real_steps()
         return ro
-
-    def _note_first(self, gained: int, env_step: int) -> None:
-        self.seen_bits |= gained
-        for s in self.spec.subtasks:
-            if s.name not in self.first_reach and gained >> self.spec.item_index[s.produces] & 1:
-                self.first_reach[s.name] = env_step
 
     # ---- checkpointing -------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -210,8 +209,6 @@ class SimWorker:
             "gen": self.gen.get_state(),
             "env_steps": self.env_steps,
             "policy_version": self.policy_version,
-            "seen_bits": self.seen_bits,
-            "first_reach": dict(self.first_reach),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -222,8 +219,6 @@ class SimWorker:
         self.gen.set_state(state["gen"])
         self.env_steps = state["env_steps"]
         self.policy_version = state["policy_version"]
-        self.seen_bits = state["seen_bits"]
-        self.first_reach = dict(state["first_reach"])
         self.sim.build_obs()
 
 
