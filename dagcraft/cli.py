@@ -65,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--deterministic", action="store_true",
                    help="every message through the codec, one torch thread: the stats equal "
                         "`dagcraft up --deterministic`'s update for update (slower)")  # fmt: skip
+    p.add_argument("--record", action="store_true",
+                   help="record every message to RUN_DIR/segment-NNN.mcap, as `dagcraft up` does")  # fmt: skip
     _tensorboard_arg(p)
 
     p = sub.add_parser(
@@ -332,8 +334,19 @@ def _dispatch(args: argparse.Namespace) -> int:
         cfg = _overrides(load_config(args.config), args)
         if args.total_steps is not None:
             cfg.total_steps = args.total_steps
-        trainer = train(cfg, resume=args.resume, progress=not args.no_progress,
-                        tensorboard=args.tensorboard, deterministic=args.deterministic)  # fmt: skip
+        sinks = []
+        if args.record:
+            from dagcraft.transport import RecordingSink
+
+            run_dir = Path(cfg.run_dir or Path("runs") / cfg.name)
+            sinks.append(RecordingSink(load_world(cfg.world), run_dir, cfg.name, skip=()))
+        try:
+            trainer = train(cfg, resume=args.resume, progress=not args.no_progress,
+                            tensorboard=args.tensorboard, deterministic=args.deterministic,
+                            sinks=sinks)  # fmt: skip
+        finally:
+            for sink in sinks:
+                sink.close()
         s = trainer.history[-1] if trainer.history else None
         log.info("done: %d updates, %d env steps, %.0f s; checkpoint %s", trainer.learner.updates,
                  trainer.learner_driver.env_steps, trainer.wall_s, trainer.checkpoint_path)  # fmt: skip

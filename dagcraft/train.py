@@ -31,7 +31,7 @@ from dagcraft.world import WorldSpec, load_world
 
 log = logging.getLogger("dagcraft.train")
 
-ROLES = ("commander", "learner", "sim-0")
+ROLES = ("monitor", "commander", "learner", "sim-0")
 
 
 @dataclasses.dataclass
@@ -174,12 +174,13 @@ def train(
 
 
 def _heartbeats(trainer: Trainer, state: int) -> None:
-    """A heartbeat per role into each recording (the services' recordings have them too)."""
+    """A heartbeat per role into each recording at the start and the end (the services'
+    recordings have them; the recording sink stands for the monitor)."""
     from dagcraft import topics
     from dagcraft.codec import header
 
-    counters = {"commander": trainer.commander_driver.counters, "learner": trainer.learner_driver.counters,
-                "sim-0": trainer.sim.counters}  # fmt: skip
+    counters = {"monitor": {}, "commander": trainer.commander_driver.counters,
+                "learner": trainer.learner_driver.counters, "sim-0": trainer.sim.counters}  # fmt: skip
     for sink in trainer.transport.sinks:
         if not isinstance(sink, RecordingSink):
             continue
