@@ -1,4 +1,4 @@
-"""The pygame renderer (dagcraft.services.sim.render): frames, GIFs and recorded episodes."""
+"""The pygame renderer (dagcraft.render) and recorded episodes (dagcraft.services.sim.render)."""
 
 from __future__ import annotations
 

@@ -360,7 +360,7 @@ def _world_msg(spec) -> pb.WorldSpec:
 @pytest.fixture(scope="module")
 def stepped():
     """A 1-env sim stepped 24 times with random actions: its frames and the states drawn."""
-    from dagcraft.services.sim.render import Renderer
+    from dagcraft.render import Renderer
 
     spec = load_world(None)
     sim = CraftSim(spec, 1, obs_mode="hrl")
@@ -425,7 +425,7 @@ def test_render_frames_writes_one_gif_frame_per_frame_message(tmp_path: Path, st
 
 def test_render_frames_rebuilds_the_simulated_state(tmp_path: Path, stepped, monkeypatch) -> None:
     """Each drawn frame is pixel-identical to drawing the sim state it was taken from."""
-    from dagcraft.services.sim import render
+    from dagcraft import render
 
     spec, frames, images = stepped
     path = tmp_path / "frames.mcap"

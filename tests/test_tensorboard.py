@@ -12,7 +12,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from test_metrics import SMALL, live_run
 
 from dagcraft.cli import main as cli_main
-from dagcraft.metrics import tensorboard_scalars
+from dagcraft.tensorboard import tensorboard_scalars
 
 CLEANRL = ("charts/episodic_return", "charts/SPS", "losses/value_loss", "losses/policy_loss",
            "losses/entropy", "losses/approx_kl", "losses/clipfrac", "losses/explained_variance")  # fmt: skip

@@ -78,7 +78,7 @@ class LearnerDriver:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._stats_file = (self.run_dir / "stats.jsonl").open("a" if resume else "w")
         if self.tensorboard is not None:
-            from dagcraft.metrics import TensorBoardLogger
+            from dagcraft.tensorboard import TensorBoardLogger
 
             self._board = TensorBoardLogger(self.tensorboard)
         self.out.publish(topics.WORLD, self.spec, sender=self.name)

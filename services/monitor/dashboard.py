@@ -83,7 +83,7 @@ class DashboardState:
         self.max_points, self.envs_shown = max_points, envs_shown
         self._lock = threading.Lock()
         self._render_lock = threading.Lock()
-        self._renderer: tuple[Any, Any] | None = None  # (1-env CraftSim, Renderer) of self.spec
+        self._renderer: Any = None  # the Renderer of self.spec
         self.updates: list[dict[str, Any]] = []
         self.weights: list[dict[str, Any]] = []
         self.decisions: collections.deque[dict[str, Any]] = collections.deque(maxlen=log_size)
@@ -250,7 +250,7 @@ class DashboardState:
         no frame has arrived."""
         from PIL import Image
 
-        from dagcraft.services.monitor.replay import _set_state
+        from dagcraft.services.monitor.replay import frame_state
 
         with self._lock:
             if not self.frames:
@@ -259,17 +259,14 @@ class DashboardState:
             frame = kept.get(seq, self.frames[-1][1]) if seq is not None else self.frames[-1][1]
             spec = self.spec
         with self._render_lock:  # pygame surfaces are not for concurrent use
-            if self._renderer is None or self._renderer[1].spec is not spec:
-                from dagcraft.services.sim.core import CraftSim
-                from dagcraft.services.sim.render import Renderer
+            if self._renderer is None or self._renderer.spec is not spec:
+                from dagcraft.render import Renderer
 
-                sim = CraftSim(spec, 1, obs_mode="hrl")
-                sim.reset(0)
-                self._renderer = (sim, Renderer(spec, cell=8))
-            sim, renderer = self._renderer
-            if not _set_state(sim, spec, frame):
+                self._renderer = Renderer(spec, cell=8)
+            state = frame_state(spec, frame)
+            if state is None:
                 return None
-            image = renderer.draw(sim, 0)
+            image = self._renderer.draw(state, 0)
         buf = io.BytesIO()
         Image.fromarray(image).save(buf, format="PNG")
         return buf.getvalue()

@@ -15,7 +15,7 @@ without the live services hearing it (a recording holds the learner's final STOP
 are rewritten: the ``Header.run_id`` inside the payloads keeps the recorded value.
 
 :func:`render_frames` draws the recorded ``dagcraft.v1.Frame`` messages of one env (what the sim
-publishes for the first env of its shard) with :class:`dagcraft.services.sim.render.Renderer`,
+publishes for the first env of its shard) with :class:`dagcraft.render.Renderer`,
 on a 1-env :class:`~dagcraft.services.sim.core.CraftSim` of the recording's world (its
 ``dagcraft.v1.WorldSpec`` message; the default world when there is none) whose state is set
 from each frame, and writes them as an animated GIF.
@@ -40,6 +40,7 @@ import numpy as np
 from dagcraft import topics as topics_mod
 from dagcraft.bus import Bus
 from dagcraft.proto import pb
+from dagcraft.render import FrameState
 from dagcraft.services.monitor.recorder import read_messages
 
 __all__ = ["render_frames", "replay", "rewrite_run", "run_replay", "topic_filter"]
@@ -198,32 +199,34 @@ def _world_of(path: str | os.PathLike[str]):
     return load_world(None)
 
 
-def _set_state(sim, spec, frame: pb.Frame) -> bool:
-    """Write a Frame into env 0 of ``sim``; False when the frame does not fit the world."""
+def frame_state(spec, frame: pb.Frame) -> FrameState | None:
+    """The env state a recorded Frame shows (for the renderer); None when it does not fit the
+    world."""
     a = spec.n_agents
     if not (len(frame.agent_x) == len(frame.agent_y) == len(frame.agent_hp) == a):
-        return False
+        return None
     x = np.asarray(frame.agent_x, np.intp)
     y = np.asarray(frame.agent_y, np.intp)
     if (x < 0).any() or (x >= spec.width).any() or (y < 0).any() or (y >= spec.height).any():
-        return False
-    sim.x[0] = x
-    sim.y[0] = y
-    sim.hp[0] = np.asarray(frame.agent_hp, np.float32)
+        return None
+    st = FrameState(spec)
+    st.x[0] = x
+    st.y[0] = y
+    st.hp[0] = np.asarray(frame.agent_hp, np.float32)
     if frame.enemy_x and frame.enemy_y and spec.enemy is not None:
         ex, ey = int(frame.enemy_x[0]), int(frame.enemy_y[0])
         if 0 <= ex < spec.width and 0 <= ey < spec.height:
-            sim.ex[0], sim.ey[0] = ex, ey
+            st.ex[0], st.ey[0] = ex, ey
         hp = int(frame.enemy_hp[0]) if frame.enemy_hp else 0
         alive = bool(frame.enemy_alive[0]) if frame.enemy_alive else hp > 0
-        sim.ehp[0] = hp if alive else 0
+        st.ehp[0] = hp if alive else 0
     n_items = len(spec.items)
-    sim.bits[0] = sum(1 << i for i, c in enumerate(frame.inventory[:n_items]) if c > 0)
-    sim.t[0] = int(frame.step)
+    st.bits[0] = sum(1 << i for i, c in enumerate(frame.inventory[:n_items]) if c > 0)
+    st.t[0] = int(frame.step)
     initial = spec.initial_option_indices
     opts = list(frame.options[:a]) + [-1] * (a - len(frame.options))
-    sim.options[0] = [o if 0 <= o < len(spec.options) else initial[i] for i, o in enumerate(opts)]
-    return True
+    st.options[0] = [o if 0 <= o < len(spec.options) else initial[i] for i, o in enumerate(opts)]
+    return st
 
 
 def render_frames(
@@ -246,15 +249,12 @@ def render_frames(
     Returns ``{"path", "frames", "skipped", "env_id", "world"}``; raises ``ValueError`` when the
     recording holds no usable frame of that env.
     """
-    from dagcraft.services.sim.core import CraftSim
-    from dagcraft.services.sim.render import Renderer, write_gif
+    from dagcraft import render
 
     if max_frames < 1:
         raise ValueError(f"max_frames must be >= 1, got {max_frames}")
     spec = _world_of(path)
-    sim = CraftSim(spec, 1, obs_mode="hrl")
-    sim.reset(0)
-    renderer = Renderer(spec, cell=cell)
+    renderer = render.Renderer(spec, cell=cell)
     images: list[np.ndarray] = []
     skipped = 0
     for rec in read_messages(path, topics=[_wildcard(topics_mod.FRAME)]):
@@ -270,16 +270,17 @@ def render_frames(
             env_id = int(frame.env_id)
         if frame.env_id != env_id:
             continue
-        if not _set_state(sim, spec, frame):
+        state = frame_state(spec, frame)
+        if state is None:
             skipped += 1
             continue
-        images.append(renderer.draw(sim, 0))
+        images.append(renderer.draw(state, 0))
         if len(images) >= max_frames:
             break
     if not images:
         which = "any env" if env_id is None else f"env {env_id}"
         raise ValueError(f"{path}: no usable {FRAME_TYPE} message of {which}")
-    out = write_gif(images, Path(out_gif), fps=fps)
+    out = render.write_gif(images, Path(out_gif), fps=fps)
     return {
         "path": str(out),
         "frames": len(images),

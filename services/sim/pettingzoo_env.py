@@ -124,7 +124,7 @@ class DagcraftParallelEnv(ParallelEnv):
         if self.render_mode != "rgb_array":
             return None
         if self._renderer is None:
-            from dagcraft.services.sim.render import Renderer
+            from dagcraft.render import Renderer
 
             self._renderer = Renderer(self.world)
         return self._renderer.draw(self.sim, 0)
