@@ -23,7 +23,7 @@ from dagcraft import topics
 from dagcraft.bus import Bus, Router
 from dagcraft.config import CHECKPOINT
 from dagcraft.proto import pb
-from dagcraft.service import TOKEN_ENV, ServiceConfig, control_token, open_bus
+from dagcraft.service import TOKEN_ENV, ServiceConfig, control_token, open_bus, service_argv
 
 log = logging.getLogger("dagcraft.launch")
 
@@ -39,35 +39,21 @@ class Member:
     args: list[str]
 
 
+MODULES = {"monitor": "dagcraft.services.monitor.service",
+           "commander": "dagcraft.services.commander.service",
+           "learner": "dagcraft.services.learner.service", "sim": "dagcraft.services.sim.service"}  # fmt: skip
+
+
 def members(cfg: ServiceConfig) -> list[Member]:
-    common = ["--config", cfg.config, "--connect", cfg.connect, "--run-id", cfg.run_id,
-              "--sim-workers", str(cfg.sim_workers), "--run-dir", str(cfg.directory),
-              "--max-policy-lag", str(cfg.max_policy_lag),
-              "--commander-timeout-s", str(cfg.commander_timeout_s)]  # fmt: skip
-    if cfg.total_steps is not None:
-        common += ["--total-steps", str(cfg.total_steps)]
-    if cfg.learner_threads is not None:
-        common += ["--learner-threads", str(cfg.learner_threads)]
-    common += ["--metrics-host", cfg.metrics_host]
-    if cfg.deterministic:
-        common.append("--deterministic")
-    if cfg.zenoh_config:  # a template: each service opens its own client-{service}.json5
-        common += ["--zenoh-config", cfg.zenoh_config]
-    monitor = [*common, *_port_arg("--dashboard-port", cfg.dashboard_port)]
-    learner = common + (["--resume"] if cfg.resume else [])
-    if cfg.tensorboard:
-        learner += ["--tensorboard", cfg.tensorboard]
-    out = [
-        Member("monitor", "dagcraft.services.monitor.service", monitor),
-        Member("commander", "dagcraft.services.commander.service", common),
-        Member("learner", "dagcraft.services.learner.service", learner),
-    ]
-    for w in range(cfg.sim_workers):
-        out.append(
-            Member(f"sim-{w}", "dagcraft.services.sim.service", [*common, "--worker", str(w)])
-        )
-    for m in out:
-        m.args = m.args + _port_arg("--metrics-port", metrics_port(cfg.metrics_port, m.name))
+    """Every service of the run with its command line: the run's ServiceConfig as flags (the
+    services' own argument definitions), each service's metrics port and sim worker index."""
+    base = dataclasses.replace(cfg, run_dir=str(cfg.directory), token=None)
+    plan = [(name, base) for name in ("monitor", "commander", "learner")]
+    plan += [(f"sim-{w}", dataclasses.replace(base, worker=w)) for w in range(cfg.sim_workers)]
+    out = []
+    for name, c in plan:
+        c = dataclasses.replace(c, metrics_port=metrics_port(cfg.metrics_port, name))
+        out.append(Member(name, MODULES[name.split("-")[0]], service_argv(c)))
     return out
 
 
@@ -81,10 +67,6 @@ def metrics_port(configured: int | None, name: str) -> int | None:
     if name in offset:
         return configured + offset[name]
     return configured + 3 + int(name.removeprefix("sim-"))
-
-
-def _port_arg(flag: str, port: int | None) -> list[str]:
-    return [] if port is None else [flag, str(port)]
 
 
 class HeartbeatWatch:

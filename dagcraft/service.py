@@ -8,13 +8,16 @@ component's core, wires it to the bus through a ``ServiceContext`` and loops unt
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import hmac
+import inspect
 import json
 import logging
 import os
 import signal
 import threading
+import textwrap
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,7 +67,9 @@ class ServiceConfig:
     """Address the /metrics server (and the monitor's dashboard) binds; 0.0.0.0 in containers."""
     metrics_port: int | None = None
     """Prometheus /metrics port: None = the service's default (monitor 9100, commander 9101,
-    learner 9102, sim 9103 + worker), 0 = a free port, negative = no metrics server."""
+    learner 9102, sim 9103 + worker), 0 = a free port, negative = no metrics server. Given to
+    ``dagcraft up``, a positive port is the first of a block: monitor P, commander P+1,
+    learner P+2, sim-i P+3+i."""
     dashboard_port: int | None = None
     """Monitor: the dashboard's port: None = 9180, 0 = a free port, negative = no dashboard."""
     tensorboard: str | None = None
@@ -94,23 +99,60 @@ class ServiceConfig:
 _ARG_TYPES = {"str": str, "int": int, "float": float, "int | None": int, "str | None": str}
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """One ``--flag`` per ServiceConfig field."""
+def field_docs(cls) -> dict[str, str]:
+    """Each dataclass field's docstring (the string literal under it), by field name."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    out = {}
+    for node, nxt in zip(body, body[1:], strict=False):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)):  # fmt: skip
+            out[node.target.id] = " ".join(str(nxt.value.value).split())
+    return out
+
+
+def add_arguments(p: argparse.ArgumentParser, *, exclude: tuple[str, ...] = (),
+                  defaults: dict | None = None) -> None:  # fmt: skip
+    """One ``--flag`` per ServiceConfig field (its docstring as the help), but ``exclude``;
+    ``defaults`` overrides a field's default (what ``dagcraft up`` shows differently)."""
+    docs = field_docs(ServiceConfig)
     for f in dataclasses.fields(ServiceConfig):
+        if f.name in exclude:
+            continue
         flag = "--" + f.name.replace("_", "-")
+        default = (defaults or {}).get(f.name, f.default)
+        helptext = docs.get(f.name, "").replace("%", "%%")
         if str(f.type) == "bool":
-            p.add_argument(flag, action="store_true")
+            p.add_argument(flag, action="store_true", help=helptext)
         else:
-            p.add_argument(flag, type=_ARG_TYPES[str(f.type)], default=f.default)
+            p.add_argument(flag, type=_ARG_TYPES[str(f.type)], default=default, help=helptext)
+
+
+def config_from_args(args: argparse.Namespace, **overrides) -> ServiceConfig:
+    """The ServiceConfig of parsed arguments (fields not on the command line keep their
+    defaults; ``overrides`` win)."""
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(ServiceConfig)
+              if hasattr(args, f.name)}  # fmt: skip
+    return ServiceConfig(**{**values, **overrides})
+
+
+def service_argv(cfg: ServiceConfig, *, exclude: tuple[str, ...] = ("token",)) -> list[str]:
+    """The command line of a service process for ``cfg``: every field that differs from its
+    default (the token never: it travels by environment)."""
+    argv: list[str] = []
+    for f in dataclasses.fields(ServiceConfig):
+        value = getattr(cfg, f.name)
+        if f.name in exclude or value == f.default:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        argv += [flag] if isinstance(value, bool) else [flag, str(value)]
+    return argv
 
 
 def parse_service_args(description: str, argv: list[str] | None = None) -> ServiceConfig:
     p = argparse.ArgumentParser(description=description)
     add_arguments(p)
-    args = p.parse_args(argv)
-    return ServiceConfig(
-        **{f.name: getattr(args, f.name) for f in dataclasses.fields(ServiceConfig)}
-    )
+    return config_from_args(p.parse_args(argv))
 
 
 class ServiceContext:
