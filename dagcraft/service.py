@@ -12,12 +12,13 @@ import ast
 import dataclasses
 import hmac
 import inspect
+import itertools
 import json
 import logging
 import os
 import signal
-import threading
 import textwrap
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -104,7 +105,7 @@ def field_docs(cls) -> dict[str, str]:
     tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     body = tree.body[0].body
     out = {}
-    for node, nxt in zip(body, body[1:], strict=False):
+    for node, nxt in itertools.pairwise(body):
         if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
                 and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)):  # fmt: skip
             out[node.target.id] = " ".join(str(nxt.value.value).split())

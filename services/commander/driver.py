@@ -120,8 +120,10 @@ class CommanderDriver:
             records = self.backend.drain_records()
             for rec in records:
                 rec.request_id = first_id
+        elif not self.out.wants(topics.QUERY_LOG):  # nobody records it (a bare local run)
+            records = []
         else:  # one summary entry per answer
-            plan = {self.spec.options[int(o)].name for row in ans.options for o in row}
+            plan = {self.spec.options[o].name for o in np.unique(ans.options).tolist() if o >= 0}
             records = [QueryRecord("assignment", self.backend.name, request_id=first_id,
                                    parsed_json=json.dumps(sorted(plan)), latency_s=latency,
                                    n_envs_served=len(ans.env_ids), n_states=ans.n_states)]  # fmt: skip

@@ -13,8 +13,8 @@ Inbound (from any thread; the transport calls them): :meth:`on_policy`, :meth:`o
 
 from __future__ import annotations
 
+import collections
 import logging
-import queue
 import threading
 import time
 
@@ -61,7 +61,8 @@ class SimDriver:
         self.worker = SimWorker(spec, cfg, worker=worker, num_envs=self.num_envs)
         self.worker.answer = self._send_requests
         self.worker.poll = self._poll
-        self.answers: queue.Queue[Answer] = queue.Queue()
+        self.answers: collections.deque[Answer] = collections.deque()  # appends are atomic
+        self._answered = threading.Event()
         self.sent_at: dict[int, float] = {}  # request id -> when it was sent
         self._lock = threading.Lock()
         self._policy: PolicyUpdate | None = None  # the newest received, not yet loaded
@@ -104,8 +105,14 @@ class SimDriver:
         """An assignment for (some of) this shard's envs (global env ids)."""
         local = np.asarray(ans.env_ids) - self.env_offset
         ok = (local >= 0) & (local < self.num_envs)
-        self.answers.put(Answer(local[ok], np.asarray(ans.request_ids)[ok], np.asarray(ans.options)[ok],
-                                np.asarray(ans.sources)[ok] if len(ans.sources) else ans.sources))  # fmt: skip
+        if ok.all():
+            self.answers.append(
+                Answer(local, np.asarray(ans.request_ids), np.asarray(ans.options), ans.sources)
+            )
+        else:  # an assignment meant for another shard's envs is not ours
+            self.answers.append(Answer(local[ok], np.asarray(ans.request_ids)[ok], np.asarray(ans.options)[ok],
+                                       np.asarray(ans.sources)[ok] if len(ans.sources) else ans.sources))  # fmt: skip
+        self._answered.set()
 
     def on_weights(self, w: WeightUpdate) -> None:
         """The Mixing Board's weights and lambda_t: applied at the next rollout (5.7)."""
@@ -189,11 +196,13 @@ class SimDriver:
                         req.ages, req.triggers)  # fmt: skip
         report = Report(self.worker.worker, glob, self.worker.env_steps, self.worker.policy_version)
         now = time.monotonic()
-        for rid in req.request_ids:
-            self.sent_at[int(rid)] = now
         self.out.publish(topics.INVENTORY, report, sender=self.name, worker=self.worker.worker)
-        if self.sync_answers or not self.answers.empty():
+        if self.sync_answers or self.answers:  # (a local commander has answered already)
             self._drain(wait_for=req.request_ids if self.sync_answers else None)
+        ctrl = self.worker.controller  # the requests still unanswered start their clocks
+        waiting = ctrl.pending[req.env_ids] & (ctrl.request_id[req.env_ids] == req.request_ids)
+        for rid in req.request_ids[waiting].tolist():
+            self.sent_at[rid] = now
         return None  # applied by _drain (now, or before a later step)
 
     def _poll(self, all_paused: bool) -> None:
@@ -203,26 +212,25 @@ class SimDriver:
         self._fallback_stale_requests()
 
     def _drain(self, block_s: float = 0.0, wait_for=None) -> None:
-        """Apply every queued answer; with ``wait_for`` (request ids), wait until they are all
-        answered or ``commander_timeout_s`` passes."""
-        waiting = {int(r) for r in wait_for} if wait_for is not None else set()
+        """Apply every queued answer; with ``block_s``, wait that long for a first one; with
+        ``wait_for`` (request ids), until they are all answered or ``commander_timeout_s``."""
+        idle = not self.answers and wait_for is None
+        if idle and (block_s <= 0 or not self._answered.wait(block_s)):
+            return  # the common case, every env step: nothing arrived
+        waiting = set(wait_for.tolist()) if wait_for is not None else set()
         deadline = time.monotonic() + self.commander_timeout_s
-        timeout = block_s
         while True:
-            try:
-                ans = (
-                    self.answers.get(timeout=timeout) if timeout > 0 else self.answers.get_nowait()
-                )
-            except queue.Empty:
-                if not waiting or time.monotonic() > deadline:
-                    break
-                timeout = 0.05
-                continue
-            self.worker.apply_answer(ans.env_ids, ans.request_ids, ans.options)
-            for rid in ans.request_ids:
-                self.sent_at.pop(int(rid), None)
-                waiting.discard(int(rid))
-            timeout = 0.05 if waiting else 0.0
+            self._answered.clear()
+            while self.answers:
+                ans = self.answers.popleft()
+                self.worker.apply_answer(ans.env_ids, ans.request_ids, ans.options)
+                if self.sent_at or waiting:
+                    for rid in ans.request_ids.tolist():
+                        self.sent_at.pop(rid, None)
+                        waiting.discard(rid)
+            if not waiting or time.monotonic() > deadline:
+                return
+            self._answered.wait(0.05)
 
     def _fallback_stale_requests(self) -> None:
         """An env never waits forever: past the timeout it keeps its options (counted)."""

@@ -23,6 +23,9 @@ import numpy as np
 from dagcraft.contracts import Requests, Trigger
 from dagcraft.world import WorldSpec
 
+# plain ints of the Trigger enum for the hot path (numpy compares an IntEnum ~6x slower)
+NONE, SUCCESS, STALE = int(Trigger.NONE), int(Trigger.SUCCESS), int(Trigger.STALE)
+
 
 class OptionController:
     def __init__(
@@ -62,7 +65,7 @@ class OptionController:
         self.age[ids] = 0
         self.cooldown[ids] = 0
         self.pending[ids] = False
-        self.trigger[ids] = Trigger.NONE
+        self.trigger[ids] = NONE
         self.request_id[ids] = 0
         self.best_phi[ids] = -np.inf
         self.since_best[ids] = 0
@@ -94,21 +97,17 @@ class OptionController:
             self.since_best += stepped[:, None]
             self.since_best[better] = 0
         if success.any():
-            self.trigger[success] = Trigger.SUCCESS
+            self.trigger[success] = SUCCESS
             self.counters["successes"] += int(success.sum())
-        stale = (
-            (self.age >= self.stale_steps)
-            & ~self._idle[self.options]
-            & (self.trigger == Trigger.NONE)
-        )
+        stale = (self.age >= self.stale_steps) & ~self._idle[self.options] & (self.trigger == NONE)
         if self.staleness == "progress":
             stale &= self.since_best >= self.progress_window
         if stale.any():
-            self.trigger[stale] = Trigger.STALE
+            self.trigger[stale] = STALE
             self.counters["stale"] += int(stale.sum())
         if len(done_ids):
             self.reset_envs(done_ids)
-        ready = (self.trigger != Trigger.NONE).any(axis=1) & ~self.pending & (self.cooldown == 0)
+        ready = (self.trigger != NONE).any(axis=1) & ~self.pending & (self.cooldown == 0)
         if not ready.any():
             return None
         ids = np.flatnonzero(ready)
@@ -134,7 +133,7 @@ class OptionController:
         ids, opts = env_ids[current], options[current]
         self.options[ids] = np.where(opts >= 0, opts, self.options[ids])
         self.age[ids] = 0
-        self.trigger[ids] = Trigger.NONE
+        self.trigger[ids] = NONE
         self.pending[ids] = False
         self.cooldown[ids] = self.cooldown_steps
         self.best_phi[ids] = -np.inf
