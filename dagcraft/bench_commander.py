@@ -28,6 +28,7 @@ def record_requests(config: str, *, max_steps: int, out: Path, seed: int = 0) ->
     """Train HRL + oracle to 90% Gold, saving every request batch the sims sent."""
     from dagcraft.config import load_config
     from dagcraft.train import train
+    from dagcraft.transport import Tap
 
     cfg = load_config(config)
     cfg.seed, cfg.total_steps, cfg.stop_at_gold_rate = seed, max_steps, 0.9
@@ -35,13 +36,12 @@ def record_requests(config: str, *, max_steps: int, out: Path, seed: int = 0) ->
     cfg.run_dir = str(out.parent / "train")
     batches: list[dict] = []
 
-    def tap(topic, report, sender, parts) -> None:  # every inventory report the sims send
+    def keep(topic, report, parts) -> None:  # every inventory report the sims send
         r = report.requests
         batches.append({"bits": r.bits.copy(), "options": r.options.copy(),
                         "triggers": r.triggers.copy()})  # fmt: skip
 
-    tap.wants = lambda topic: topic.name == "inventory"
-    trainer = train(cfg, progress=False, sinks=[tap])
+    trainer = train(cfg, progress=False, sinks=[Tap(keep, "inventory")])
     gold = trainer.tracker.goal_rate()
     out.parent.mkdir(parents=True, exist_ok=True)
     sizes = np.array([len(b["bits"]) for b in batches])

@@ -3,8 +3,8 @@ the data it subscribed to; it never knows which transport carries it.
 
 - :class:`LocalTransport`: one process, direct calls. ``publish`` hands the data to every
   subscriber of the topic at once (synchronously, in the publisher's thread) and to every
-  *sink*: :class:`RecordingSink` writes each message to MCAP as the monitor would, encoded by
-  the same codec; a tap (a plain callable) sees the data itself. With ``roundtrip=True`` every
+  *sink* that wants the topic: :class:`RecordingSink` writes each message to MCAP as the
+  monitor would, encoded by the same codec; a :class:`Tap` hands the data itself to a function. With ``roundtrip=True`` every
   delivery goes through the codec (encode, serialize, parse, decode), so a driver gets exactly
   what it would get over Zenoh (``--deterministic`` runs use it).
 - :class:`ZenohTransport`: ``codec.encode`` + the service's bus; a subscription decodes each
@@ -73,8 +73,21 @@ class LocalTransport:
 
 
 def _sink_wants(sink, topic: topics.Topic) -> bool:
-    wants = getattr(sink, "wants", None)  # a sink is a callable, optionally with wants(topic)
-    return True if wants is None else wants(topic)
+    return sink.wants(topic)
+
+
+class Tap:
+    """A sink that hands the data published on some topics to ``fn(topic, data, parts)``
+    (benchmarks and tests read a run's traffic this way)."""
+
+    def __init__(self, fn: Callable[[topics.Topic, Any, dict], None], *names: str):
+        self.fn, self.names = fn, set(names)
+
+    def wants(self, topic: topics.Topic) -> bool:
+        return topic.name in self.names
+
+    def __call__(self, topic: topics.Topic, data: Any, sender: str, parts: dict) -> None:
+        self.fn(topic, data, parts)
 
 
 class RecordingSink:

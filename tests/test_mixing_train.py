@@ -11,6 +11,7 @@ import pytest
 from dagcraft.config import load_config
 from dagcraft.services.sim.planner import GoalPlanner
 from dagcraft.train import build_trainer
+from dagcraft.transport import Tap
 from dagcraft.world import load_world
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -80,11 +81,9 @@ def test_mixing_weights_reach_the_planner_at_the_update_boundary(tmp_path):
     cfg.ppo.num_epochs = 2
     published = []
 
-    def tap(topic, data, sender, parts):
-        published.append(data)
-
-    tap.wants = lambda topic: topic.name == "weights"
-    tr = build_trainer(cfg, sinks=[tap])
+    tr = build_trainer(
+        cfg, sinks=[Tap(lambda topic, data, parts: published.append(data), "weights")]
+    )
     s = tr.step()
     (vec,) = published  # one weight vector per update, for the next one
     assert vec.update == s["update"] + 1 and vec.ema_weights == tr.board.weights.tolist()
