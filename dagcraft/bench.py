@@ -105,7 +105,7 @@ def bench_train(
     from dagcraft.train import evaluate, train
 
     cfg = dataclasses.replace(
-        cfg, total_steps=max_steps, stop_at_gold_rate=goal_rate, checkpoint_every=0
+        cfg, total_steps=max_steps, stop_at_goal_rate=goal_rate, checkpoint_every=0
     )
     start = time.perf_counter()
     trainer = train(cfg, progress=False)
@@ -120,8 +120,9 @@ def bench_train(
         "max_steps": max_steps,
         "env_steps": trainer.learner_driver.env_steps,
         "updates": trainer.learner.updates,
-        "steps_to_first_gold": tr.first_reach.get(goal) if goal else None,
-        "steps_to_gold90": tr.steps_to_goal90,
+        "goal": goal,
+        "steps_to_first_goal": tr.first_reach.get(goal) if goal else None,
+        "steps_to_goal90": tr.steps_to_goal90,
         "wall_s": round(wall, 1),
         "env_steps_per_s": round(trainer.learner_driver.env_steps / wall),
         "update_s_fraction": round(sum(h["update_seconds"] for h in hist) / max(wall, 1e-9), 3),
@@ -138,16 +139,25 @@ def bench_train(
     if eval_episodes:
         t0 = time.perf_counter()
         ev = evaluate(trainer, episodes=eval_episodes)
-        out["gold_eval_rate"] = ev["goal_rate"]
+        out["goal_eval_rate"] = ev["goal_rate"]
         out["eval_completion"] = ev["completion"]
         out["eval_s"] = round(time.perf_counter() - t0, 1)
+    for old, new in OLD_KEYS.items():  # the names before the goal was the world's (one release)
+        if new in out:
+            out[old] = out[new]
     out["machine"] = machine()
     return out
 
 
+#: Output keys renamed when the goal stopped being the thesis's gold; kept as aliases for one
+#: release (to be removed after 2027-03).
+OLD_KEYS = {"steps_to_first_gold": "steps_to_first_goal", "steps_to_gold90": "steps_to_goal90",
+            "gold_eval_rate": "goal_eval_rate"}  # fmt: skip
+
+
 def summarize_seeds(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Mean / min / max of the headline numbers over seeds (None where a run never got there)."""
-    keys = ["steps_to_first_gold", "steps_to_gold90", "gold_eval_rate", "wall_s", "env_steps_per_s"]
+    keys = ["steps_to_first_goal", "steps_to_goal90", "goal_eval_rate", "wall_s", "env_steps_per_s"]
     out: dict[str, Any] = {"seeds": [r["seed"] for r in runs]}
     for k in keys:
         vals = [r.get(k) for r in runs]
@@ -172,7 +182,7 @@ def bench_services(
     from dagcraft.train import build_trainer
 
     cfg = dataclasses.replace(
-        cfg, total_steps=max_steps, checkpoint_every=0, stop_at_gold_rate=None
+        cfg, total_steps=max_steps, checkpoint_every=0, stop_at_goal_rate=None
     )
     with tempfile.TemporaryDirectory() as tmp:
         cfg.run_dir = str(Path(tmp) / "inproc")

@@ -1,8 +1,8 @@
 """``dagcraft bench commander``: how many LLM calls an HRL run needs, and how fast they are.
 
-1. The request stream of an HRL run to 90% Gold: read from an MCAP recording's inventory reports
+1. The request stream of an HRL run to 90% goal: read from an MCAP recording's inventory reports
    (``--recording``), or made by training HRL with the oracle commander in process, tapping every
-   request batch the sims send (the run stops at 90% Gold). Saved as ``requests.npz`` for reuse.
+   request batch the sims send (the run stops at 90% goal). Saved as ``requests.npz`` for reuse.
 2. The stream replayed, batch by batch in order, through the commander (dedup per batch) and the
    chosen backend (its LRU cache across batches), as a training run would. Printed: decisions/s,
    backend-call latency p50/p99, cache hit rate, backend calls against the thesis's 12,752-14,036
@@ -31,7 +31,7 @@ def record_requests(config: str, *, max_steps: int, out: Path, seed: int = 0) ->
     from dagcraft.transport import Tap
 
     cfg = load_config(config)
-    cfg.seed, cfg.total_steps, cfg.stop_at_gold_rate = seed, max_steps, 0.9
+    cfg.seed, cfg.total_steps, cfg.stop_at_goal_rate = seed, max_steps, 0.9
     cfg.commander.backend = "oracle"
     cfg.run_dir = str(out.parent / "train")
     batches: list[dict] = []
@@ -42,11 +42,11 @@ def record_requests(config: str, *, max_steps: int, out: Path, seed: int = 0) ->
                         "triggers": r.triggers.copy()})  # fmt: skip
 
     trainer = train(cfg, progress=False, sinks=[Tap(keep, "inventory")])
-    gold = trainer.tracker.goal_rate()
+    goal = trainer.tracker.goal_rate()
     out.parent.mkdir(parents=True, exist_ok=True)
     sizes = np.array([len(b["bits"]) for b in batches])
     np.savez_compressed(
-        out, sizes=sizes, env_steps=trainer.learner_driver.env_steps, gold=gold,
+        out, sizes=sizes, env_steps=trainer.learner_driver.env_steps, goal=goal,
         bits=np.concatenate([b["bits"] for b in batches]),
         options=np.concatenate([b["options"] for b in batches]),
         triggers=np.concatenate([b["triggers"] for b in batches]),
@@ -72,7 +72,8 @@ def load_requests(path: Path) -> tuple[list[dict], dict]:
     ends = np.cumsum(z["sizes"])
     starts = ends - z["sizes"]
     batches = [{k: z[k][a:b] for k in ("bits", "options", "triggers")} for a, b in zip(starts, ends, strict=True)]  # fmt: skip
-    return batches, {"env_steps": int(z["env_steps"]), "gold_rate": float(z["gold"])}
+    rate = z["goal"] if "goal" in z.files else z["gold"]  # (files made before 2026-12-18)
+    return batches, {"env_steps": int(z["env_steps"]), "goal_rate": float(rate)}
 
 
 def bench_commander(

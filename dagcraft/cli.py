@@ -391,7 +391,7 @@ def _bench_train(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(base, seed=seed, run_dir=str(run_dir))
         runs.append(bench_train(cfg, max_steps=args.max_steps, eval_episodes=args.eval_episodes))
         log.info("seed %d: %s", seed, {k: runs[-1].get(k) for k in
-                 ("steps_to_gold90", "gold_eval_rate", "wall_s", "env_steps_per_s")})  # fmt: skip
+                 ("steps_to_goal90", "goal_eval_rate", "wall_s", "env_steps_per_s")})  # fmt: skip
     _print(
         runs[0] if len(runs) == 1 else {"runs": runs, "summary": summarize_seeds(runs)}, args.json
     )
@@ -438,7 +438,7 @@ def _bench_commander(args: argparse.Namespace) -> int:
         source: dict = {"recording": args.recording}
     else:
         if not args.requests.exists():
-            log.info("recording the request stream of an HRL + oracle run to 90%% Gold ...")
+            log.info("recording the request stream of an HRL + oracle run to 90%% goal ...")
             record_requests(str(args.config), max_steps=args.max_steps, out=args.requests)
         batches, source = load_requests(args.requests)
     result = {**bench_commander(cfg, batches, max_seconds=args.max_seconds), "stream": source,
@@ -490,7 +490,7 @@ COMMANDS: tuple[Command, ...] = (
             _report_args, _report),
     Command("bench", "benchmarks (print numbers)", sub=(
         Command("sim", "simulator throughput with random actions", _bench_sim_args, _bench_sim),
-        Command("train", "train to 90%% gold, then confirm on 1,000 fresh episodes",
+        Command("train", "train to 90%% goal, then confirm on 1,000 fresh episodes",
                 _bench_train_args, _bench_train),
         Command("commander", "LLM calls an HRL run needs (dedup + cache) and their latency",
                 _bench_commander_args, _bench_commander),

@@ -347,7 +347,7 @@ def episodes_to_msgs(batch: Episodes, spec: WorldSpec) -> list[pb.EpisodeSummary
             worker=batch.worker, env_id=int(ep["env_id"][i]) + batch.env_offset,
             episode_return=float(ep["final_return"][i]), length=int(ep["final_length"][i]),
             subtasks_reached=reached, terminated=won or over, truncated=not (won or over),
-            game_over=over, gold=int(won),
+            game_over=over, goal=int(won),
         ))  # fmt: skip
     return out
 
@@ -367,7 +367,7 @@ def frames_to_msgs(f: Frames, spec: WorldSpec) -> list[pb.Frame]:
             enemy_hp=[int(raw["ehp"][t, 0])], enemy_alive=[bool(raw["ehp"][t, 0] > 0)],
             inventory=[bits >> i & 1 for i in range(len(spec.items))],
             options=f.options[t, 0].tolist(), reward=float(f.env_rewards[t, 0]),
-            done=bool(f.dones[t, 0]), bridge_built=bool(bits & crossing) if crossing else True,
+            done=bool(f.dones[t, 0]), crossing_open=bool(bits & crossing) if crossing else True,
         ))  # fmt: skip
     return out
 

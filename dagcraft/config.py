@@ -8,12 +8,15 @@ an unknown key in a config file is an error naming the file, line and key.
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from dagcraft.world import WorldSpec
 from dagcraft.yamlpos import ConfigError, Located, build_dataclass, load_file, load_text
+
+log = logging.getLogger("dagcraft.config")
 
 CHECKPOINT = "checkpoint.pt"
 """The run directory's one checkpoint file (the learner's part; in process the sims' and the
@@ -69,8 +72,11 @@ class MixingConfig:
     """lambda_t at the end of the decay (and after)."""
     lambda_decay_updates: int = 500
     """Updates over which lambda_t falls linearly from lambda_init to lambda_final."""
-    lambda_trigger_subtask: str | None = "bridge"
-    """The decay starts when this subtask's completion first reaches lambda_trigger_rate."""
+    lambda_trigger_subtask: str | None = None
+    """The decay starts when this subtask's completion first reaches lambda_trigger_rate; None:
+    the world's bottleneck (``WorldSpec.bottleneck``: its ``shaping.decay_trigger``, else the
+    subtask that opens the river crossing, the thesis's Bridge, else the first subtask half way
+    up to the goal). A rate of 0 starts the decay at once."""
     lambda_trigger_rate: float = 0.4
     """Completion rate of lambda_trigger_subtask that starts the decay."""
     memory_size: int = 3
@@ -276,8 +282,9 @@ class TrainConfig:
     """Save a checkpoint every this many updates (0: only at the end)."""
     run_dir: str | None = None
     """Where checkpoints and logs go; null: runs/<name>."""
-    stop_at_gold_rate: float | None = None
-    """Stop once this fraction of the last stats_window episodes got the goal (benchmarks)."""
+    stop_at_goal_rate: float | None = None
+    """Stop once this fraction of the last stats_window episodes reached the world's goal
+    (benchmarks). (``stop_at_gold_rate`` in older files is read as this.)"""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     hrl: HRLConfig = field(default_factory=HRLConfig)
     mixing: MixingConfig = field(default_factory=MixingConfig)
@@ -318,7 +325,20 @@ class TrainConfig:
                 raise ConfigError(f"config: {key}: {msg}")
 
 
+#: Old key -> new key: read for one release, with a warning (the thesis world's names left the
+#: code: the goal is whatever the world's terminal subtasks are).
+RENAMED = {"stop_at_gold_rate": "stop_at_goal_rate"}
+
+
 def parse_config(doc: Located) -> TrainConfig:
+    if isinstance(doc.data, dict):
+        for old, new in RENAMED.items():
+            if old in doc.data:
+                if new in doc.data:
+                    raise doc.error((old,), f"give either {old} or {new} (the new name), not both")
+                log.warning("%s: %s is now called %s", doc.source, old, new)
+                doc.data[new] = doc.data.pop(old)
+                doc.lines[(new,)] = doc.lines.get((old,), 0)
     cfg = build_dataclass(doc, TrainConfig)
     try:
         cfg.validate()

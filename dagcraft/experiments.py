@@ -7,7 +7,7 @@ the seeds, the run mode and an env-step budget::
     description: HRL Meta-Controller with the DAG oracle (the programmed commander)
     thesis: Table 8/9 reference; Figures 22-26
     base: configs/hrl_oracle.yaml
-    overrides: {stop_at_gold_rate: null}
+    overrides: {stop_at_goal_rate: null}
     seeds: [0, 1, 2]
     run: in-process          # or: services (every service an OS process, `dagcraft up`)
     budget: 3000000          # env steps per seed (overrides total_steps)

@@ -246,7 +246,7 @@ class ServiceMetrics:
         self._last_rollout_t = now
 
     def _on_episode(self, msg: pb.EpisodeSummary) -> None:
-        outcome = "goal" if msg.gold > 0 else "game_over" if msg.game_over else "truncated"
+        outcome = "goal" if msg.goal > 0 else "game_over" if msg.game_over else "truncated"
         self.episodes.labels(outcome).inc()
         self.episode_return.observe(msg.episode_return)
         for name in msg.subtasks_reached:

@@ -139,7 +139,7 @@ def train(
     sinks=(),
     deterministic: bool = False,
 ) -> Trainer:
-    """Train until the run is over (``cfg.total_steps`` env steps or ``stop_at_gold_rate``),
+    """Train until the run is over (``cfg.total_steps`` env steps or ``stop_at_goal_rate``),
     ``max_updates``, or the callback returns True. Writes ``stats.jsonl`` and the checkpoint
     under the run directory; ``sinks`` (e.g. a :class:`RecordingSink`) see every message."""
     trainer = build_trainer(cfg, sinks=sinks, deterministic=deterministic, tensorboard=tensorboard,

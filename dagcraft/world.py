@@ -164,6 +164,7 @@ class WorldSpec:
     inventory_slots: int
     normalize_positions: bool
     d_max: float
+    decay_trigger: str | None = None  # shaping.decay_trigger as written (None: derived)
     source_yaml: str = field(default="", repr=False, compare=False)
     source: str = field(default="<string>", compare=False)
 
@@ -210,6 +211,31 @@ class WorldSpec:
         order = _topological(self.subtasks, self.producer)
         assert order is not None  # validated at load
         return tuple(order)
+
+    @cached_property
+    def bottleneck(self) -> str:
+        """The subtask whose mastery starts the Mixing Board's shaping decay (thesis 5.6: "the
+        critical Bridge bottleneck"): ``shaping.decay_trigger`` when the world names one, else
+        the subtask that opens the river crossing, else the first subtask (in topological
+        order) half way up to the goal, ``ceil(depth(goal) / 2)`` layers deep."""
+        if self.decay_trigger is not None:
+            return self.decay_trigger
+        if self.crossing_item is not None:
+            return self.producer[self.crossing_item].name
+        depth = self.subtask_depths
+        goal = max((depth[g] for g in self.goal_subtasks), default=max(depth.values()))
+        half = math.ceil(goal / 2)
+        return next(n for n in self.topo_order if depth[n] >= half)
+
+    @cached_property
+    def subtask_depths(self) -> dict[str, int]:
+        """Each subtask's depth in the DAG: 0 with no requirements, else 1 + its deepest
+        requirement's."""
+        depth: dict[str, int] = {}
+        for name in self.topo_order:
+            reqs = self.subtask_by_name[name].requires
+            depth[name] = 1 + max(depth[self.producer[r].name] for r in reqs) if reqs else 0
+        return depth
 
     def prerequisites(self, subtask: str) -> set[str]:
         """All subtasks that must be done before ``subtask`` (transitively)."""
@@ -572,10 +598,15 @@ def parse_world(doc: Located) -> WorldSpec:
     normalize = r.boolean(
         obs.get("normalize_positions", True), ("observation", "normalize_positions")
     )
-    shaping = r.mapping(top.get("shaping", {}), ("shaping",), {"d_max"})
+    shaping = r.mapping(top.get("shaping", {}), ("shaping",), {"d_max", "decay_trigger"})
     d_max = r.number(
         shaping.get("d_max", math.ceil(math.hypot(width, height))), ("shaping", "d_max"), lo=1.0
     )
+    decay_trigger = shaping.get("decay_trigger")
+    if decay_trigger is not None and decay_trigger not in {s.name for s in subtasks}:
+        raise r.fail(
+            ("shaping", "decay_trigger"), f"{decay_trigger!r} is not a subtask of this world"
+        )
 
     spec = WorldSpec(
         name=r.name(top.get("name", Path(doc.source).stem), ("name",)),
@@ -598,6 +629,7 @@ def parse_world(doc: Located) -> WorldSpec:
         inventory_slots=slots,
         normalize_positions=normalize,
         d_max=d_max,
+        decay_trigger=decay_trigger,
         source_yaml=doc.text,
         source=doc.source,
     )

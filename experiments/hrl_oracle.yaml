@@ -6,7 +6,7 @@ description: HRL Meta-Controller, DAG oracle commander
 thesis: Tables 8, 9 (reference for the four HRL columns); Figures 22-26
 base: configs/hrl_oracle.yaml
 overrides:
-  stop_at_gold_rate: null
+  stop_at_goal_rate: null
   ppo:
     torch_threads: 1  # a shared 2-core machine: one thread stalls less when others hold the cores
 seeds: [0, 1, 2]

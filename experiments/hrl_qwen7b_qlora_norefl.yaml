@@ -6,7 +6,7 @@ description: HRL, Qwen2.5-7B-Instruct + QLoRA adapter (4-bit NF4), reflection of
 thesis: Tables 8, 9 (the QLoRA columns); Figures 22-26
 base: configs/hrl_oracle.yaml
 overrides:
-  stop_at_gold_rate: null
+  stop_at_goal_rate: null
   hrl:
     reflection: false
   commander:

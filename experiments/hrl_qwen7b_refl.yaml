@@ -6,7 +6,7 @@ description: HRL, qwen2.5:7b base via Ollama, with counterfactual reflection on 
 thesis: Tables 8, 9 (the No-LoRA columns); Figures 22-26
 base: configs/hrl_oracle.yaml
 overrides:
-  stop_at_gold_rate: null
+  stop_at_goal_rate: null
   hrl:
     reflection: true
   commander:

@@ -6,7 +6,7 @@ description: HRL, SmolLM2-135M-Instruct + the LoRA adapter of the fine-tuning is
 thesis: Tables 8, 9 (a SmolLM2 counterpart of the QLoRA columns); Figures 22-26
 base: configs/hrl_oracle.yaml
 overrides:
-  stop_at_gold_rate: null
+  stop_at_goal_rate: null
   ppo:
     torch_threads: 1  # a shared 2-core CPU: one thread each (the LLM too)
   hrl:

@@ -6,7 +6,7 @@ description: Overhead, HRL 128 updates as services, the programmed commander (DA
 thesis: 7.4.2 (8.30 h programmed, 12.27 h cloud API, 7.78 h local Qwen)
 base: configs/hrl_oracle.yaml
 overrides:
-  stop_at_gold_rate: null
+  stop_at_goal_rate: null
   commander:
     backend: oracle
 seeds: [0]

@@ -130,12 +130,8 @@ def reachable_states(spec: WorldSpec) -> list[int]:
 
 
 def subtask_depths(spec: WorldSpec) -> dict[str, int]:
-    """DAG depth of each subtask: 0 with no requirements, else 1 + its deepest requirement's."""
-    depth: dict[str, int] = {}
-    for name in spec.topo_order:
-        reqs = spec.subtask_by_name[name].requires
-        depth[name] = 1 + max(depth[spec.producer[r].name] for r in reqs) if reqs else 0
-    return depth
+    """DAG depth of each subtask (``WorldSpec.subtask_depths``)."""
+    return spec.subtask_depths
 
 
 def n_phases(spec: WorldSpec) -> int:

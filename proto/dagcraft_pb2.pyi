@@ -305,7 +305,7 @@ class RolloutBatch(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., worker: _Optional[int] = ..., policy_version: _Optional[int] = ..., num_envs: _Optional[int] = ..., num_steps: _Optional[int] = ..., env_offset: _Optional[int] = ..., arrays: _Optional[_Iterable[_Union[Array, _Mapping]]] = ..., episodes: _Optional[_Iterable[_Union[EpisodeSummary, _Mapping]]] = ..., commander_queries: _Optional[int] = ..., staleness_resets: _Optional[int] = ..., collect_seconds: _Optional[float] = ...) -> None: ...
 
 class EpisodeSummary(_message.Message):
-    __slots__ = ("header", "worker", "env_id", "episode_return", "length", "subtasks_reached", "terminated", "truncated", "game_over", "gold")
+    __slots__ = ("header", "worker", "env_id", "episode_return", "length", "subtasks_reached", "terminated", "truncated", "game_over", "goal")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     WORKER_FIELD_NUMBER: _ClassVar[int]
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
@@ -315,7 +315,7 @@ class EpisodeSummary(_message.Message):
     TERMINATED_FIELD_NUMBER: _ClassVar[int]
     TRUNCATED_FIELD_NUMBER: _ClassVar[int]
     GAME_OVER_FIELD_NUMBER: _ClassVar[int]
-    GOLD_FIELD_NUMBER: _ClassVar[int]
+    GOAL_FIELD_NUMBER: _ClassVar[int]
     header: Header
     worker: int
     env_id: int
@@ -325,11 +325,11 @@ class EpisodeSummary(_message.Message):
     terminated: bool
     truncated: bool
     game_over: bool
-    gold: int
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., worker: _Optional[int] = ..., env_id: _Optional[int] = ..., episode_return: _Optional[float] = ..., length: _Optional[int] = ..., subtasks_reached: _Optional[_Iterable[str]] = ..., terminated: _Optional[bool] = ..., truncated: _Optional[bool] = ..., game_over: _Optional[bool] = ..., gold: _Optional[int] = ...) -> None: ...
+    goal: int
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., worker: _Optional[int] = ..., env_id: _Optional[int] = ..., episode_return: _Optional[float] = ..., length: _Optional[int] = ..., subtasks_reached: _Optional[_Iterable[str]] = ..., terminated: _Optional[bool] = ..., truncated: _Optional[bool] = ..., game_over: _Optional[bool] = ..., goal: _Optional[int] = ...) -> None: ...
 
 class Frame(_message.Message):
-    __slots__ = ("header", "env_id", "step", "agent_x", "agent_y", "agent_hp", "enemy_x", "enemy_y", "enemy_hp", "enemy_alive", "inventory", "options", "reward", "done", "bridge_built")
+    __slots__ = ("header", "env_id", "step", "agent_x", "agent_y", "agent_hp", "enemy_x", "enemy_y", "enemy_hp", "enemy_alive", "inventory", "options", "reward", "done", "crossing_open")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
     STEP_FIELD_NUMBER: _ClassVar[int]
@@ -344,7 +344,7 @@ class Frame(_message.Message):
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
     REWARD_FIELD_NUMBER: _ClassVar[int]
     DONE_FIELD_NUMBER: _ClassVar[int]
-    BRIDGE_BUILT_FIELD_NUMBER: _ClassVar[int]
+    CROSSING_OPEN_FIELD_NUMBER: _ClassVar[int]
     header: Header
     env_id: int
     step: int
@@ -359,8 +359,8 @@ class Frame(_message.Message):
     options: _containers.RepeatedScalarFieldContainer[int]
     reward: float
     done: bool
-    bridge_built: bool
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., env_id: _Optional[int] = ..., step: _Optional[int] = ..., agent_x: _Optional[_Iterable[int]] = ..., agent_y: _Optional[_Iterable[int]] = ..., agent_hp: _Optional[_Iterable[int]] = ..., enemy_x: _Optional[_Iterable[int]] = ..., enemy_y: _Optional[_Iterable[int]] = ..., enemy_hp: _Optional[_Iterable[int]] = ..., enemy_alive: _Optional[_Iterable[bool]] = ..., inventory: _Optional[_Iterable[int]] = ..., options: _Optional[_Iterable[int]] = ..., reward: _Optional[float] = ..., done: _Optional[bool] = ..., bridge_built: _Optional[bool] = ...) -> None: ...
+    crossing_open: bool
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., env_id: _Optional[int] = ..., step: _Optional[int] = ..., agent_x: _Optional[_Iterable[int]] = ..., agent_y: _Optional[_Iterable[int]] = ..., agent_hp: _Optional[_Iterable[int]] = ..., enemy_x: _Optional[_Iterable[int]] = ..., enemy_y: _Optional[_Iterable[int]] = ..., enemy_hp: _Optional[_Iterable[int]] = ..., enemy_alive: _Optional[_Iterable[bool]] = ..., inventory: _Optional[_Iterable[int]] = ..., options: _Optional[_Iterable[int]] = ..., reward: _Optional[float] = ..., done: _Optional[bool] = ..., crossing_open: _Optional[bool] = ...) -> None: ...
 
 class Heartbeat(_message.Message):
     __slots__ = ("header", "service", "pid", "uptime_s", "state", "queue_depth", "policy_version", "counters", "detail")

@@ -61,7 +61,7 @@ def _messages(spec) -> list[tuple[str, object]]:
                                       fallback=True)),
         (topics.WEIGHTS.key(RUN), pb.WeightVector(update=2, subtasks=["wood", "stone"],
                                                   ema_weights=[1.2, 0.8], shaping_lambda=0.9)),
-        (topics.EPISODE.key(RUN, worker=0), pb.EpisodeSummary(gold=1, episode_return=43.0)),
+        (topics.EPISODE.key(RUN, worker=0), pb.EpisodeSummary(goal=1, episode_return=43.0)),
         (topics.EPISODE.key(RUN, worker=0), pb.EpisodeSummary(truncated=True)),
         (topics.ROLLOUT.key(RUN, worker=0), pb.RolloutBatch(worker=0)),
     ]  # fmt: skip

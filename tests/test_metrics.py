@@ -139,7 +139,7 @@ def test_sim_metrics_from_rollouts_and_episodes() -> None:
     ro.arrays.append(pack_array("masks", masks))
     m.observe(topics.ROLLOUT, ro, 1000)
     m.observe(topics.ROLLOUT, ro, 1000)
-    m.observe(topics.EPISODE, pb.EpisodeSummary(episode_return=43.0, gold=1,
+    m.observe(topics.EPISODE, pb.EpisodeSummary(episode_return=43.0, goal=1,
                                                 subtasks_reached=["wood", "gold"]), 50)  # fmt: skip
     m.observe(topics.EPISODE, pb.EpisodeSummary(episode_return=2.0, truncated=True,
                                                 subtasks_reached=["wood"]), 40)  # fmt: skip

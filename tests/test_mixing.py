@@ -51,7 +51,9 @@ def test_defaults_are_table_3():
     assert (cfg.cooldown, cfg.eta_decay, cfg.rollback) == (25, 0.995, False)
     assert (cfg.rollback_window, cfg.rollback_drop) == (25, 0.20)
     assert (cfg.lambda_init, cfg.lambda_final, cfg.lambda_decay_updates) == (1.0, 0.01, 500)
-    assert (cfg.lambda_trigger_subtask, cfg.lambda_trigger_rate) == ("bridge", 0.4)
+    # the decay trigger is the world's bottleneck: in the thesis world the crossing's bridge
+    assert (cfg.lambda_trigger_subtask, cfg.lambda_trigger_rate) == (None, 0.4)
+    assert LambdaSchedule.from_config(cfg, SPEC).subtask == SPEC.bottleneck == "bridge"
     assert (cfg.max_retries, cfg.backoff_base_s) == (3, 1.0)
     assert cfg.budget is None and cfg.budget_for(SPEC) == 7.0
     assert NAMES == ["wood", "stone", "workbench", "iron", "bridge", "enemy", "gold"]
@@ -336,7 +338,7 @@ def test_rollback_negative_and_zero_baselines():
 
 
 def test_lambda_schedule():
-    lam = LambdaSchedule()
+    lam = LambdaSchedule.from_config(MixingConfig(), SPEC)
     assert all(lam.step({"bridge": 0.39}) == 1.0 for _ in range(50))
     assert lam.step({"bridge": 0.4}) == 1.0  # the decay starts here
     values = [lam.step({"bridge": 0.0}) for _ in range(600)]  # latched: drops do not matter

@@ -50,7 +50,7 @@ def episode(
         terminated=terminated,
         truncated=truncated,
         game_over=terminated,
-        gold=2,
+        goal=1,
     )
 
 
@@ -234,7 +234,7 @@ def sample_messages() -> dict[str, Message]:
             options=[3, -1],
             reward=-0.25,
             done=True,
-            bridge_built=True,
+            crossing_open=True,
         ),
         "dagcraft.v1.Heartbeat": pb.Heartbeat(
             header=header(),

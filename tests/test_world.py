@@ -429,3 +429,19 @@ def test_duplicate_mapping_key_is_an_error():
     )
     msg = error_of(text)
     assert msg.startswith(f"{SRC}:{line_of(text, '[40, 40]')}: zones.wood: "), msg
+
+
+def test_the_bottleneck_is_derived_from_the_world():
+    """The Mixing Board's shaping decay starts on the world's bottleneck: the subtask that opens
+    the crossing (the thesis's bridge), else the first half way up to the goal, unless the
+    world names one."""
+    assert load_world().bottleneck == "bridge"
+    tiny = parse_world_text(TINY, SRC)  # no crossing: ore 0, ingot 1, tool 2 -> depth 1
+    assert tiny.subtask_depths == {"ore": 0, "ingot": 1, "tool": 2}
+    assert tiny.bottleneck == "ingot"
+    named = parse_world_text(
+        TINY.replace("subtasks:\n", "shaping: {decay_trigger: ore}\nsubtasks:\n"), SRC
+    )
+    assert named.bottleneck == "ore"
+    bad = TINY.replace("subtasks:\n", "shaping: {decay_trigger: bridge}\nsubtasks:\n")
+    assert_error(bad, line_of(bad, "shaping:"), "shaping.decay_trigger", "not a subtask")

@@ -4,7 +4,7 @@ A :class:`LearnerDriver` waits for one rollout from every sim worker, runs a MAP
 them, and publishes the new policy (version + 1) and the update's statistics. It owns the run's
 progress: env steps, completion rates over the last finished episodes, first-reach steps (exact
 to the env step, from each rollout's ``first_gain``), ``stats.jsonl``, TensorBoard scalars, the
-checkpoint and the end of the run (the env-step budget, or ``stop_at_gold_rate``), which it
+checkpoint and the end of the run (the env-step budget, or ``stop_at_goal_rate``), which it
 announces with a Stop on the control topic.
 
 Inbound: :meth:`on_rollout` (any thread), :meth:`on_weights` (Mixing runs: the weights in force,
@@ -93,8 +93,8 @@ class LearnerDriver:
 
     @property
     def done(self) -> bool:
-        """The env-step budget is spent, or the goal rate of ``stop_at_gold_rate`` reached."""
-        rate = self.cfg.stop_at_gold_rate
+        """The env-step budget is spent, or the goal rate of ``stop_at_goal_rate`` reached."""
+        rate = self.cfg.stop_at_goal_rate
         reached = rate is not None and self.tracker.full() and self.tracker.goal_rate() >= rate
         return self.env_steps >= self.cfg.total_steps or reached
 

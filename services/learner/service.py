@@ -4,7 +4,7 @@ Zenoh transport. MAPPO over rollouts that arrive on the bus.
 It publishes the world spec and the current policy weights (again every few seconds while it
 waits, so a sim that joins late gets them), waits for one rollout from every sim worker,
 updates, publishes the new weights (version + 1) and the training stats, checkpoints, and
-when the run is over (env-step budget or ``stop_at_gold_rate``) publishes STOP and exits 0.
+when the run is over (env-step budget or ``stop_at_goal_rate``) publishes STOP and exits 0.
 """
 
 from __future__ import annotations

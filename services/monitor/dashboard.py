@@ -179,7 +179,7 @@ class DashboardState:
 
     def _on_episode(self, payload: bytes) -> None:
         msg = pb.EpisodeSummary.FromString(payload)
-        outcome = "goal" if msg.gold > 0 else "game_over" if msg.game_over else "truncated"
+        outcome = "goal" if msg.goal > 0 else "game_over" if msg.game_over else "truncated"
         self.episodes["total"] += 1
         self.episodes[outcome] += 1
 

@@ -238,7 +238,7 @@ class MixingBoard:
                                        max_retries=cfg.max_retries, backoff_base_s=cfg.backoff_base_s)  # fmt: skip
         self.trigger = CriticTrigger([s.name for s in spec.subtasks], cfg)
         self.rollback = Rollback(cfg.rollback_window, cfg.rollback_drop)
-        self.lam = LambdaSchedule.from_config(cfg)
+        self.lam = LambdaSchedule.from_config(cfg, spec)
         self.lambda_value = cfg.lambda_init
         self.memory: list[Intervention] = []
         self.counters = dict.fromkeys(self.COUNTERS, 0)

@@ -129,7 +129,7 @@ class LambdaSchedule:
 
     def __init__(
         self,
-        subtask: str | None = "bridge",
+        subtask: str | None = None,
         rate: float = 0.4,
         init: float = 1.0,
         final: float = 0.01,
@@ -142,9 +142,11 @@ class LambdaSchedule:
         self.value = init
 
     @classmethod
-    def from_config(cls, cfg: MixingConfig) -> LambdaSchedule:
+    def from_config(cls, cfg: MixingConfig, spec: WorldSpec) -> LambdaSchedule:
+        """The schedule of ``cfg`` in world ``spec`` (no trigger subtask: the world's
+        bottleneck)."""
         return cls(
-            cfg.lambda_trigger_subtask,
+            cfg.lambda_trigger_subtask or spec.bottleneck,
             cfg.lambda_trigger_rate,
             cfg.lambda_init,
             cfg.lambda_final,

@@ -50,11 +50,8 @@ def weight_keys(spec: WorldSpec, display_names: Mapping[str, str] | None = None)
 
 def target_depths(spec: WorldSpec) -> np.ndarray:
     """Depth of each target in the DAG: the least depth of its subtasks, a subtask's depth being
-    the longest chain of prerequisites below it (roots 0)."""
-    depth: dict[str, int] = {}
-    for name in spec.topo_order:
-        sub = spec.subtask_by_name[name]
-        depth[name] = max((depth[spec.producer[r].name] + 1 for r in sub.requires), default=0)
+    the longest chain of prerequisites below it (roots 0, ``WorldSpec.subtask_depths``)."""
+    depth = spec.subtask_depths
     return np.array([min(depth[s] for s in t.subtasks) for t in spec.targets], dtype=np.int64)
 
 
