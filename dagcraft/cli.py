@@ -96,6 +96,62 @@ def _world(args: argparse.Namespace) -> int:
     return 0
 
 
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH (e.g. 48x40), got {text!r}") from None
+    return w, h
+
+
+def _generate_args(p: argparse.ArgumentParser) -> None:
+    from dagcraft.worldgen import LIMITS, VOCABULARIES
+
+    def lim(key: str) -> str:
+        return f"{LIMITS[key][0]}..{LIMITS[key][1]}"
+
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--agents", type=int, default=2, help=f"agents ({lim('agents')})")
+    p.add_argument("--depth", type=int, default=4,
+                   help=f"layers from the resources to the goal ({lim('depth')})")  # fmt: skip
+    p.add_argument("--branches", type=int, default=2, help=f"items per layer ({lim('branches')})")
+    p.add_argument("--traps", type=int, default=0,
+                   help=f"subtasks that pay and lead nowhere the goal needs ({lim('traps')})")  # fmt: skip
+    p.add_argument("--size", type=_size, default=None, metavar="WxH",
+                   help=f"grid size ({lim('width')} each; default: drawn)")  # fmt: skip
+    p.add_argument("--river", choices=["yes", "no"], default=None,
+                   help="a river with a crossing to open (default: drawn, 2 in 3)")  # fmt: skip
+    p.add_argument("--enemy", choices=["none", "static", "dynamic"], default="none")
+    p.add_argument("--vocab", choices=sorted(VOCABULARIES), default="train",
+                   help="the name vocabulary (train and heldout share no name)")  # fmt: skip
+    p.add_argument("--name", default=None, help="the world's name (default: from the parameters)")
+    p.add_argument("--out", type=Path, required=True, help="the YAML file to write")
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from dagcraft.worldgen import GenParams, WorldGenError, generate_text
+
+    width, height = args.size or (None, None)
+    params = GenParams(seed=args.seed, agents=args.agents, depth=args.depth,
+                       branches=args.branches, traps=args.traps, width=width, height=height,
+                       river=None if args.river is None else args.river == "yes",
+                       enemy=args.enemy, vocab=args.vocab, name=args.name)  # fmt: skip
+    try:
+        text = generate_text(params)
+    except WorldGenError as exc:
+        log.error("world generate: --%s", exc)
+        return 2
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text, encoding="utf-8")
+    from dagcraft.world import load_world
+
+    spec = load_world(args.out)
+    log.info("wrote %s: world %r, %d agents, %d items, %d subtasks (%d traps)", args.out, spec.name,
+             spec.n_agents, len(spec.items), len(spec.subtasks),
+             len(spec.subtasks) - len(spec.goal_relevant))  # fmt: skip
+    return 0
+
+
 def describe_world(spec) -> dict:
     return {
         "name": spec.name,
@@ -465,8 +521,12 @@ COMMANDS: tuple[Command, ...] = (
             lambda p: _render_args(p, "runs/demo/episode.gif", full=False),
             lambda a: _render(a, demo=True)),
     Command("render", "render an episode of the world to a GIF", _render_args, _render),
-    Command("world", "validate a world spec and print what it derives",
-            lambda p: p.add_argument("file", type=Path, nargs="?", default=None), _world),
+    Command("world", "world files: check one and print what it derives, or generate one", sub=(
+        Command("show", "validate a world spec and print what it derives (the default)",
+                lambda p: p.add_argument("file", type=Path, nargs="?", default=None), _world),
+        Command("generate", "write a random cooperative world the validator accepts",
+                _generate_args, _generate),
+    )),
     Command("train", "train in one process (the role drivers on the local transport)",
             _train_args, _train),
     Command("up", "run the services (router, monitor, commander, learner, sims) as processes",
@@ -524,6 +584,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    i = next((j for j, a in enumerate(argv) if not a.startswith("-")), None)
+    if i is not None and argv[i] == "world" and (len(argv) == i + 1 or argv[i + 1] not in
+                                                 ("show", "generate", "-h", "--help")):  # fmt: skip
+        argv.insert(i + 1, "show")  # `dagcraft world FILE` as before
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,

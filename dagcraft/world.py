@@ -94,6 +94,7 @@ class Subtask:
     requires: tuple[str, ...] = ()
     agents_required: int = 1  # agents that must stand in the zone when one interacts
     terminal: bool = False  # gaining its item ends the episode (the win)
+    consumes: tuple[str, ...] = ()  # required items it uses up (they must be made again)
 
 
 @dataclass(frozen=True)
@@ -213,6 +214,18 @@ class WorldSpec:
         return tuple(order)
 
     @cached_property
+    def goal_relevant(self) -> frozenset[str]:
+        """The subtasks on a path to the goal: the terminal ones and their prerequisites (every
+        subtask when the world has no terminal one). The others are traps: they pay, and lead
+        nowhere the goal needs."""
+        if not self.goal_subtasks:
+            return frozenset(s.name for s in self.subtasks)
+        out = set(self.goal_subtasks)
+        for g in self.goal_subtasks:
+            out |= self.prerequisites(g)
+        return frozenset(out)
+
+    @cached_property
     def bottleneck(self) -> str:
         """The subtask whose mastery starts the Mixing Board's shaping decay (thesis 5.6: "the
         critical Bridge bottleneck"): ``shaping.decay_trigger`` when the world names one, else
@@ -271,7 +284,7 @@ class WorldSpec:
         while todo:
             bits = todo.pop()
             for sub in self.available(bits):
-                nxt = bits | self.bits([sub.produces])
+                nxt = (bits | self.bits([sub.produces])) & ~self.bits(sub.consumes)
                 if nxt not in seen:
                     seen.add(nxt)
                     todo.append(nxt)
@@ -678,7 +691,7 @@ def _parse_enemy(r: _Reader, top: dict, width: int, height: int, items: list[str
 
 _SUBTASK_KEYS = {
     "name", "option", "target", "produces", "reward", "agents", "requires",
-    "agents_required", "terminal",
+    "agents_required", "terminal", "consumes",
 }  # fmt: skip
 
 
@@ -754,6 +767,7 @@ def _parse_subtasks(r, top, items, zone_names, n_agents, enemy) -> list[Subtask]
                     s.get("agents_required", 1), (*p, "agents_required"), lo=1, hi=n_agents
                 ),
                 terminal=r.boolean(s.get("terminal", False), (*p, "terminal")),
+                consumes=_consumes(r, s, p, requires, target),
             )
         )
     for i, s in enumerate(out):
@@ -765,6 +779,18 @@ def _parse_subtasks(r, top, items, zone_names, n_agents, enemy) -> list[Subtask]
         first = next(s.index for s in out if s.name == cycle[0])
         raise r.fail(("subtasks", first), f"the subtasks form a cycle: {' -> '.join(cycle)}")
     return out
+
+
+def _consumes(r: _Reader, s: dict, p: tuple, requires: list[str], target: str) -> tuple[str, ...]:
+    out = []
+    for j, item in enumerate(r.seq(s.get("consumes", []), (*p, "consumes"))):
+        item = r.name(item, (*p, "consumes", j))
+        if item not in requires:
+            raise r.fail((*p, "consumes", j), f"'{item}' is not among the subtask's requires")
+        out.append(item)
+    if out and target == ENEMY_TARGET:
+        raise r.fail((*p, "consumes"), "fighting the enemy uses nothing up")
+    return tuple(out)
 
 
 def _topological(subtasks, producer) -> list[str] | None:

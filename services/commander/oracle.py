@@ -2,7 +2,8 @@
 7.4.2, and the labeller of the fine-tuning dataset, 6.9.1).
 
 Nothing here names an item: the plan follows from the spec. For an inventory it walks the
-feasible subtasks in topological order and gives each one to free responsible agents, as many
+feasible subtasks on a path to the goal (``WorldSpec.goal_relevant``: traps are never chosen)
+in topological order and gives each one to free responsible agents, as many
 as the subtask needs in its zone (a cooperative subtask is only started when enough agents are
 free to do it together). An agent left without a subtask joins a subtask it is responsible
 for that a partner took (e.g. both craft the pickaxe, both fight the enemy); otherwise it idles.
@@ -20,7 +21,8 @@ def oracle_plan(spec: WorldSpec, bits: int) -> tuple[int, ...]:
     free = list(range(spec.n_agents))
     plan: dict[int, int] = {}
     taken: list = []
-    for sub in sorted(spec.available(bits), key=lambda s: spec.topo_order.index(s.name)):
+    useful = [s for s in spec.available(bits) if s.name in spec.goal_relevant]
+    for sub in sorted(useful, key=lambda s: spec.topo_order.index(s.name)):
         eligible = [a for a in sub.agents if a in free]
         if not eligible or len(eligible) < sub.agents_required:
             continue

@@ -54,8 +54,9 @@ def dag_lines(spec: WorldSpec, display_names: Mapping[str, str] | None = None) -
         needs = " + ".join(s.requires) if s.requires else "nothing"
         who = ", ".join(f"agent {a}" for a in s.agents)
         together = " together" if s.agents_required > 1 else ""
+        uses = f"; uses up {' + '.join(s.consumes)}" if s.consumes else ""
         out.append(
-            f"- {s.option}: gets {s.produces}; needs {needs}; at {names[s.target]}; "
+            f"- {s.option}: gets {s.produces}; needs {needs}{uses}; at {names[s.target]}; "
             f"by {who}{together}"
         )
     return out

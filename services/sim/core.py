@@ -11,6 +11,8 @@ Rules (thesis chapter 4 and 6.4; choices where the thesis is silent are in docs/
 - actions: 0 up, 1 down, 2 left, 3 right, 4 interact. Moves into the grid edge or a blocked
   cell (the river, until the crossing's item is had) leave the agent in place; agents may share
   a cell.
+- a subtask that ``consumes`` items removes them from the inventory when it is done (they must
+  be made again; each making pays again).
 - interact inside a zone makes the first (topological order) subtask of that zone whose
   requirements are had, whose item is not, and whose ``agents_required`` agents stand in the
   zone; agents act in index order within a step, sharing one inventory.
@@ -146,6 +148,8 @@ class CraftSim:
         self._n_inv = n_inv
         subs = spec.subtasks
         self._sub_bit = np.array([0] + [1 << spec.item_index[s.produces] for s in subs], np.intp)
+        self._sub_clear = np.array([~0] + [~spec.bits(s.consumes) for s in subs], np.intp)
+        self._consumes = any(s.consumes for s in subs)
         self._sub_reward = np.array([0.0] + [s.reward for s in subs], np.float32)
         self._sub_terminal = np.array([False] + [s.terminal for s in subs], bool)
         # craft[zone1, inventory, agents in zone] -> subtask index + 1 (0: nothing happens)
@@ -304,6 +308,8 @@ class CraftSim:
         for k in range(self.n_agents):
             code = self._craft[zone1[:, k] * zs + bits * is_ + present[:, k]]
             bits |= self._sub_bit[code]
+            if self._consumes:  # a subtask that uses up what it required
+                bits &= self._sub_clear[code]
             rewards += self._sub_reward[code]
             terminal |= self._sub_terminal[code]
 
