@@ -155,6 +155,74 @@ OLD_KEYS = {"steps_to_first_gold": "steps_to_first_goal", "steps_to_gold90": "st
             "gold_eval_rate": "goal_eval_rate"}  # fmt: skip
 
 
+def world_files(directory) -> list:
+    """The world files of a suite folder (``*.yaml``, sorted by name)."""
+    from pathlib import Path
+
+    files = sorted(Path(directory).glob("*.yaml"))
+    if not files:
+        raise ValueError(f"no world file (*.yaml) in {directory}")
+    return files
+
+
+def bench_suite(cfg, worlds: list, *, max_steps: int, eval_episodes: int = 200,
+                goal_rate: float = 0.9, seeds: int = 1, run_dir: str | None = None) -> dict[str, Any]:  # fmt: skip
+    """``cfg`` trained on every world of ``worlds`` (files), ``seeds`` seeds each, as
+    :func:`bench_train` does: until ``goal_rate`` of the last 1,000 episodes reached the goal or
+    ``max_steps``; then ``eval_episodes`` fresh episodes. One row per world and seed, a summary."""
+    import dataclasses
+    import logging
+    from pathlib import Path
+
+    from dagcraft.world import load_world
+
+    log = logging.getLogger("dagcraft.bench")
+    rows = []
+    for path in worlds:
+        spec = load_world(path)
+        depth = (
+            max(spec.subtask_depths[g] for g in spec.goal_subtasks) + 1 if spec.goal_subtasks else 0
+        )
+        for seed in range(seeds):
+            out = Path(run_dir or "runs/bench_suite") / f"{cfg.name}-{spec.name}-s{seed}"
+            c = dataclasses.replace(cfg, world=str(path), seed=seed, run_dir=str(out))
+            r = bench_train(
+                c, max_steps=max_steps, eval_episodes=eval_episodes, goal_rate=goal_rate
+            )
+            row = {"world": spec.name, "file": str(path), "seed": seed, "agents": spec.n_agents,
+                   "depth": depth, "items": len(spec.items),
+                   "traps": len(spec.subtasks) - len(spec.goal_relevant), "goal": r["goal"],
+                   "steps_to_first_goal": r["steps_to_first_goal"],
+                   "steps_to_goal90": r["steps_to_goal90"], "goal_eval_rate": r.get("goal_eval_rate"),
+                   "env_steps": r["env_steps"], "wall_s": r["wall_s"],
+                   "env_steps_per_s": r["env_steps_per_s"]}  # fmt: skip
+            log.info("%s seed %d: first goal %s, 90%% goal %s, fresh-episode goal %s, %.0f s",
+                     spec.name, seed, row["steps_to_first_goal"], row["steps_to_goal90"],
+                     row["goal_eval_rate"], row["wall_s"])  # fmt: skip
+            rows.append(row)
+    reached = [r for r in rows if r["steps_to_first_goal"] is not None]
+    mastered = [r for r in rows if r["steps_to_goal90"] is not None]
+    return {
+        "benchmark": "suite",
+        "config": cfg.name,
+        "mode": cfg.mode,
+        "backend": cfg.commander.backend,
+        "max_steps": max_steps,
+        "runs": rows,
+        "summary": {
+            "runs": len(rows),
+            "goal_reached": len(reached),
+            "goal90_reached": len(mastered),
+            "goal90_fraction": round(len(mastered) / len(rows), 3) if rows else None,
+            "median_steps_to_goal90": float(np.median([r["steps_to_goal90"] for r in mastered]))
+            if mastered
+            else None,
+            "wall_s": round(sum(r["wall_s"] for r in rows), 1),
+        },
+        "machine": machine(),
+    }
+
+
 def summarize_seeds(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Mean / min / max of the headline numbers over seeds (None where a run never got there)."""
     keys = ["steps_to_first_goal", "steps_to_goal90", "goal_eval_rate", "wall_s", "env_steps_per_s"]

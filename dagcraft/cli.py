@@ -454,6 +454,43 @@ def _bench_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_suite_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, required=True)
+    p.add_argument(
+        "--worlds", type=Path, default=None, help="a folder of world files (default: worlds/suite)"
+    )
+    p.add_argument(
+        "--backend", default=None, help="override commander.backend (oracle, random, ...)"
+    )
+    p.add_argument("--max-steps", type=int, default=10_000_000)
+    p.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1 on every world")
+    p.add_argument("--eval-episodes", type=int, default=200)
+    p.add_argument("--run-dir", type=Path, default=None)
+    p.add_argument("--out", type=Path, default=None, help="also write the JSON result here")
+    _json_arg(p)
+
+
+def _bench_suite(args: argparse.Namespace) -> int:
+    from dagcraft.bench import bench_suite, world_files
+    from dagcraft.config import load_config
+
+    cfg = load_config(args.config)
+    if args.backend is not None:
+        cfg.commander.backend = args.backend
+        cfg.validate()
+    from dagcraft.world import suite_path
+
+    folder = args.worlds or suite_path()
+    result = bench_suite(cfg, world_files(folder), max_steps=args.max_steps,
+                         eval_episodes=args.eval_episodes, seeds=args.seeds,
+                         run_dir=str(args.run_dir) if args.run_dir else None)  # fmt: skip
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=2) + "\n")
+    _print(result, args.json)
+    return 0
+
+
 def _bench_commander_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=Path("configs/hrl_oracle.yaml"))
     p.add_argument("--backend", default="hf", help="oracle, hf, ollama or openai")
@@ -552,6 +589,8 @@ COMMANDS: tuple[Command, ...] = (
         Command("sim", "simulator throughput with random actions", _bench_sim_args, _bench_sim),
         Command("train", "train to 90%% goal, then confirm on 1,000 fresh episodes",
                 _bench_train_args, _bench_train),
+        Command("suite", "a config on every world of a suite: first goal, 90%% goal, fresh episodes",
+                _bench_suite_args, _bench_suite),
         Command("commander", "LLM calls an HRL run needs (dedup + cache) and their latency",
                 _bench_commander_args, _bench_commander),
         Command("soak", "the service stack for N minutes: memory per process, messages lost",

@@ -193,7 +193,8 @@ class ShiftConfig:
 @dataclass
 class CommanderConfig:
     backend: str = "oracle"
-    """'oracle' (the DAG planner), 'fake' (scripted, tests), 'scripted' (the Mixing Board's fixed
+    """'oracle' (the DAG planner), 'random' (any DAG-feasible option: the baseline a commander's
+    choices are measured against), 'fake' (scripted, tests), 'scripted' (the Mixing Board's fixed
     priority hierarchy), 'none' (sparse baseline), or an LLM: 'hf' (a local transformers model),
     'ollama' (an Ollama server) or 'openai' (any OpenAI-compatible chat endpoint)."""
     model: str = ""
@@ -306,7 +307,7 @@ class TrainConfig:
             (self.ppo.activation in ("relu", "tanh"), "ppo.activation", "must be 'relu' or 'tanh'"),
             (self.ppo.bf16 in ("auto", "on", "off"), "ppo.bf16", "must be 'auto', 'on' or 'off'"),
             (self.hrl.staleness in ("fixed", "progress"), "hrl.staleness", "must be 'fixed' or 'progress'"),
-            (self.commander.backend in ("oracle", "fake", "none", "scripted", *LLM_BACKENDS),
+            (self.commander.backend in ("oracle", "random", "fake", "none", "scripted", *LLM_BACKENDS),
              "commander.backend", f"unknown backend {self.commander.backend!r}"),
             (self.commander.fallback in ("previous", "oracle"), "commander.fallback",
              "must be 'previous' or 'oracle'"),

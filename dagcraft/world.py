@@ -433,6 +433,11 @@ def default_world_path() -> Path:
     return Path(str(resources.files("dagcraft.worlds").joinpath("thesis.yaml")))
 
 
+def suite_path() -> Path:
+    """The embedded benchmark suite of worlds (``worlds/suite/``)."""
+    return Path(str(resources.files("dagcraft.worlds").joinpath("suite")))
+
+
 def load_world(path: str | Path | None = None) -> WorldSpec:
     """Load and validate a world spec file (the default world when ``path`` is None)."""
     located = load_file(path if path is not None else default_world_path())

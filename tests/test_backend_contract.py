@@ -13,7 +13,13 @@ from fake_llm import FakeLLMServer
 
 from dagcraft.config import CommanderConfig
 from dagcraft.services.commander.contract import backend_contract_test, sample_states
-from dagcraft.services.commander.core import Backend, FakeBackend, OracleBackend, ScriptedWeights
+from dagcraft.services.commander.core import (
+    Backend,
+    FakeBackend,
+    OracleBackend,
+    RandomFeasibleBackend,
+    ScriptedWeights,
+)
 from dagcraft.services.commander.llm import (
     HFClient,
     LLMBackend,
@@ -60,6 +66,16 @@ def test_the_oracle_keeps_the_contract():
 def test_the_fake_keeps_the_contract():
     backend_contract_test(FakeBackend(SPEC), SPEC)
     backend_contract_test(FakeBackend(SPEC, script=lambda s: oracle_plan(SPEC, s.bits)), SPEC)
+
+
+def test_the_random_feasible_commander_keeps_the_contract():
+    backend = RandomFeasibleBackend(SPEC, seed=3)
+    backend_contract_test(backend, SPEC)
+    states = sample_states(SPEC, n=20)
+    for st, dec in zip(states, backend.decide(states), strict=True):  # feasible, never random junk
+        for agent, o in enumerate(dec.options):
+            opt = SPEC.options[o]
+            assert opt.is_idle or (agent in opt.agents and SPEC.option_feasible(o, st.bits))
 
 
 def test_the_scripted_weights_keep_the_contract():

@@ -120,6 +120,33 @@ class FakeBackend(Backend):
         return out
 
 
+class RandomFeasibleBackend(Backend):
+    """A commander without judgement: for each state, each agent gets an option drawn uniformly
+    among the DAG-feasible options it is responsible for (traps included; IDLE only when
+    nothing else is feasible). The baseline that shows whether a commander's choices matter."""
+
+    name = "random"
+    fast = True
+    options = True
+
+    def __init__(self, spec: WorldSpec, seed: int = 0):
+        super().__init__(spec)
+        self.rng = np.random.default_rng(seed)
+        n = 1 << len(spec.items)
+        # per inventory and agent: the feasible options it may take (IDLE when none)
+        self.choices = [[[o.index for o in spec.options if not o.is_idle and a in o.agents
+                          and spec.option_feasible(o.index, bits)] or [spec.idle_index]
+                         for a in range(spec.n_agents)] for bits in range(n)]  # fmt: skip
+
+    def decide(self, states: list[State]) -> list[Decision]:
+        out = []
+        for st in states:
+            row = self.choices[st.bits]
+            opts = tuple(int(c[self.rng.integers(len(c))]) for c in row)
+            out.append(Decision(opts, Source.ORACLE, "random feasible"))
+        return out
+
+
 class ScriptedWeights(Backend):
     """The Mixing Board's programmed commander: a fixed priority hierarchy from the DAG, so the
     loop runs with no LLM. A target's logit is ``top - step * depth`` (:func:`target_depths`),
@@ -226,7 +253,7 @@ class Commander:
                 yield self._part([(st, self.backend.decide([st])[0])], keys, env_ids, request_ids)
 
 
-BACKENDS = ("oracle", "fake", "scripted", "hf", "ollama", "openai")
+BACKENDS = ("oracle", "random", "fake", "scripted", "hf", "ollama", "openai")
 
 
 def make_backend(name: str, spec: WorldSpec, cfg=None) -> Backend:
@@ -236,6 +263,8 @@ def make_backend(name: str, spec: WorldSpec, cfg=None) -> Backend:
         return OracleBackend(spec)
     if name == "fake":
         return FakeBackend(spec)
+    if name == "random":
+        return RandomFeasibleBackend(spec, seed=cfg.seed + 7 if cfg is not None else 0)
     if name == "scripted":
         return ScriptedWeights(spec)
     if name in ("hf", "ollama", "openai"):
