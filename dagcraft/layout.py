@@ -20,14 +20,18 @@ N_ACTIONS = 5
 OBS_MODES = ("hrl", "mixing")
 
 
+def goal_bits(n_targets: int) -> int:
+    """Width of the Mixing Board's goal code: enough bits for every target plus "none", at
+    least 3 (the thesis's 3-dim embedding, which holds 7 targets)."""
+    return max(3, (n_targets).bit_length())
+
+
 def goal_codes(n_targets: int) -> np.ndarray:
-    """The Mixing Board's 3-dim goal embedding, indexed by goal + 1: the binary code of
-    (target index + 1), so it names which goal is active, never where it is; row 0 (all zeros)
-    is "no active goal". Worlds with more than 7 targets spread codes over [0, 1] instead."""
-    n_codes = n_targets + 1
-    codes = (np.arange(n_codes)[:, None] >> np.arange(3)) & 1
-    if n_codes > 8:
-        codes = np.stack([np.arange(n_codes) / (n_codes - 1)] * 3, axis=1)
+    """The Mixing Board's goal embedding, indexed by goal + 1: the binary code of (target index
+    + 1) over :func:`goal_bits` bits, so it names which goal is active, never where it is; row 0
+    (all zeros) is "no active goal". Every target of any world has its own code."""
+    bits = goal_bits(n_targets)
+    codes = (np.arange(n_targets + 1)[:, None] >> np.arange(bits)) & 1
     return codes.astype(np.float32)
 
 
@@ -65,8 +69,9 @@ def write_obs(spec: WorldSpec, out, state, per_agent, mode: str) -> np.ndarray:
         out[..., 5 : 5 + slots] = state[..., None, o + 3 : o + 3 + slots]
         out[..., 5 + slots :] = _eye(len(spec.options))[per_agent]
     elif mode == "mixing":
-        out[..., 2:5] = goal_codes(len(spec.targets))[per_agent]
-        out[..., 5 : 5 + slots] = state[..., None, o + 3 : o + 3 + slots]
+        g = goal_bits(len(spec.targets))
+        out[..., 2 : 2 + g] = goal_codes(len(spec.targets))[per_agent]
+        out[..., 2 + g : 2 + g + slots] = state[..., None, o + 3 : o + 3 + slots]
     else:
         raise ValueError(f"unknown obs mode {mode!r}")
     return out

@@ -386,8 +386,9 @@ class WorldSpec:
     # ---- observation sizes --------------------------------------------------------------------
     @property
     def obs_dim_mixing(self) -> int:
-        """Mixing-Board local obs: position (2) + goal embedding (3) + inventory slots."""
-        return 2 + 3 + self.inventory_slots
+        """Mixing-Board local obs: position (2) + goal code (3 bits, more when the world has
+        over 7 targets: ``layout.goal_bits``) + inventory slots."""
+        return 2 + max(3, len(self.targets).bit_length()) + self.inventory_slots
 
     @property
     def obs_dim_hrl(self) -> int:

@@ -138,3 +138,28 @@ def test_a_consuming_trap_uses_up_what_it_took():
     assert sim.bits[0] & spec.bits([trap.produces])  # made ...
     assert not sim.bits[0] & spec.bits(trap.consumes)  # ... and what it needed is gone
     assert sim.rewards[0] == pytest.approx(spec.step_penalty + trap.reward)
+
+
+def test_the_suite_holds_valid_worlds_and_the_thesis_world_as_it_ships():
+    from dagcraft.world import default_world_path, load_world, suite_path
+
+    files = sorted(suite_path().glob("*.yaml"))
+    specs = {f.stem: load_world(f) for f in files}
+    assert (suite_path() / "thesis.yaml").read_text() == default_world_path().read_text()
+    assert {s.n_agents for s in specs.values()} >= {2, 3, 4}
+    depths = {max(s.subtask_depths[g] for g in s.goal_subtasks) + 1 for s in specs.values()}
+    assert min(depths) <= 3 and max(depths) >= 6
+    traps = [len(s.subtasks) - len(s.goal_relevant) for s in specs.values()]
+    assert 0 in traps and max(traps) >= 2
+
+
+def test_the_mixing_goal_code_names_every_target_of_any_world():
+    from dagcraft.layout import goal_codes
+
+    for n in (1, 7, 8, 15, 16):
+        codes = goal_codes(n)
+        assert len({tuple(c) for c in codes}) == n + 1  # one code each, and "none"
+        assert not codes[0].any()
+    assert goal_codes(7).shape == (8, 3)  # the thesis world keeps its 15-dim observation
+    _, spec = world(seed=2, depth=6, traps=2, river=True)  # more than 7 targets
+    assert len(spec.targets) > 7 and spec.obs_dim_mixing == 2 + 4 + spec.inventory_slots

@@ -2,10 +2,11 @@
 
 For the shared inventory and the current weight vector ``w`` (one weight per target), agent
 i's goal is ``argmax_{j in F_i(x)} R_base_j * w_j`` (eq. 17), where ``F_i(x)`` are the targets
-with a feasible subtask agent i is responsible for. Cooperative override: when the better
-scoring agent's goal is a cooperative target (one of its subtasks names several responsible
-agents: the workbench, the bridge, the enemy) and that target is feasible for the partner, the
-partner is pulled to it too. The weights change only at update boundaries, so the whole
+with a feasible subtask agent i is responsible for. Cooperative override, taking the agents
+from the best-scoring down: when an agent's goal is a cooperative target (one of its subtasks
+names several responsible agents, like the thesis's workbench, bridge and enemy), every agent
+not yet placed for which that target is feasible is pulled to it too (with two agents: the
+better-scoring agent's cooperative goal pulls its partner). The weights change only at update boundaries, so the whole
 mapping inventory -> goals is recomputed then (2**items entries) and a step is one gather.
 """
 
@@ -46,17 +47,21 @@ class GoalPlanner:
         best = score.argmax(axis=2)
         best_score = np.take_along_axis(score, best[..., None], axis=2)[..., 0]
         goals = np.where(np.isfinite(best_score), best, -1)
-        if self.spec.n_agents == 2:
-            lead = np.where(best_score[:, 0] >= best_score[:, 1], 0, 1)  # the better-scoring agent
-            rows = np.arange(len(goals))
+        # cooperative override, best-scoring agent first: an agent whose goal is a cooperative
+        # target pulls every agent not yet placed for which that target is feasible too
+        rows = np.arange(len(goals))
+        order = np.argsort(-best_score, axis=1, kind="stable")  # (inv, A), ties: lower index
+        placed = np.zeros_like(goals, dtype=bool)
+        for rank in range(self.spec.n_agents):
+            lead = order[:, rank]
             g = goals[rows, lead]
-            partner = 1 - lead
-            pull = (
-                (g >= 0)
-                & self.cooperative[np.maximum(g, 0)]
-                & self.feasible[rows, partner, np.maximum(g, 0)]
-            )
-            goals[rows[pull], partner[pull]] = g[pull]
+            free = ~placed[rows, lead]
+            coop = free & (g >= 0) & self.cooperative[np.maximum(g, 0)]
+            placed[rows, lead] = True
+            for b in range(self.spec.n_agents):
+                pull = coop & ~placed[:, b] & self.feasible[rows, b, np.maximum(g, 0)]
+                goals[pull, b] = g[pull]
+                placed[pull, b] = True
         self.table = goals
         return goals
 
