@@ -225,6 +225,25 @@ class WorldSpec:
             out |= self.prerequisites(g)
         return frozenset(out)
 
+    def still_needed(self, bits: int) -> set[str]:
+        """The subtasks whose item the goal still needs, given the inventory ``bits``: the goal's
+        (when not had) and, recursively, the producers of every missing item they require. An
+        item already had needs nothing more (so a prerequisite that was used up is not made
+        again unless something still missing requires it)."""
+        need: set[str] = set()
+        todo = [self.subtask_by_name[g].produces for g in self.goal_subtasks]
+        if not todo:
+            todo = [s.produces for s in self.subtasks]
+        while todo:
+            item = todo.pop()
+            if bits >> self.item_index[item] & 1:
+                continue
+            sub = self.producer[item]
+            if sub.name not in need:
+                need.add(sub.name)
+                todo.extend(sub.requires)
+        return need
+
     @cached_property
     def bottleneck(self) -> str:
         """The subtask whose mastery starts the Mixing Board's shaping decay (thesis 5.6: "the

@@ -270,3 +270,31 @@ def test_make_backend_rejects_unknown_names():
     assert make_backend("oracle", SPEC).name == "oracle"
     with pytest.raises(ValueError, match="unknown commander backend"):
         make_backend("gpt", SPEC)
+
+
+def test_the_oracle_pursues_what_the_goal_still_needs():
+    """Traps are never chosen, and a prerequisite that a trap used up is made again only when
+    something still missing needs it (the generator's traps consume; the thesis world's
+    reachable inventories never lose an item, so its plans there are unchanged)."""
+    from dagcraft.world import parse_world_text
+    from dagcraft.worldgen import GenParams, generate_text
+
+    spec = parse_world_text(generate_text(GenParams(seed=2, depth=4, traps=2, river=True)), "<t>")
+    traps = {s.name for s in spec.subtasks} - spec.goal_relevant
+    for bits in spec.reachable_inventories():
+        plan = [spec.options[o] for o in oracle_plan(spec, bits)]
+        assert not any(o.subtask in traps for o in plan)
+        needed = spec.still_needed(bits)
+        assert all(o.is_idle or o.subtask in needed for o in plan)
+    # everything the goal needs is had but what a trap consumed, which nothing missing needs
+    (trap,) = [s for s in spec.subtasks if s.consumes]
+    goal = spec.subtask_by_name[spec.goal_subtasks[0]]
+    had = spec.bits(spec.subtask_by_name[n].produces for n in spec.prerequisites(goal.name))
+    had &= ~spec.bits(trap.consumes)
+    if not any(c in goal.requires for c in trap.consumes):  # the consumed item is not a direct need
+        plan = [spec.options[o].subtask for o in oracle_plan(spec, had)]
+        assert goal.name in plan and trap.consumes[0] not in {
+            spec.subtask_by_name[p].produces for p in plan if p
+        }
+    assert SPEC.still_needed(SPEC.bits(["pickaxe"])) >= {"iron", "wood"}
+    assert "stone" not in SPEC.still_needed(SPEC.bits(["pickaxe"]))  # only the pickaxe needed it

@@ -2,8 +2,9 @@
 7.4.2, and the labeller of the fine-tuning dataset, 6.9.1).
 
 Nothing here names an item: the plan follows from the spec. For an inventory it walks the
-feasible subtasks on a path to the goal (``WorldSpec.goal_relevant``: traps are never chosen)
-in topological order and gives each one to free responsible agents, as many
+feasible subtasks the goal still needs (``WorldSpec.still_needed``: traps are never chosen, nor
+a prerequisite of an item already had) in topological order and gives each one to free
+responsible agents, as many
 as the subtask needs in its zone (a cooperative subtask is only started when enough agents are
 free to do it together). An agent left without a subtask joins a subtask it is responsible
 for that a partner took (e.g. both craft the pickaxe, both fight the enemy); otherwise it idles.
@@ -21,7 +22,8 @@ def oracle_plan(spec: WorldSpec, bits: int) -> tuple[int, ...]:
     free = list(range(spec.n_agents))
     plan: dict[int, int] = {}
     taken: list = []
-    useful = [s for s in spec.available(bits) if s.name in spec.goal_relevant]
+    needed = spec.still_needed(bits)
+    useful = [s for s in spec.available(bits) if s.name in needed]
     for sub in sorted(useful, key=lambda s: spec.topo_order.index(s.name)):
         eligible = [a for a in sub.agents if a in free]
         if not eligible or len(eligible) < sub.agents_required:
