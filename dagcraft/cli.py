@@ -379,8 +379,10 @@ def _experiment_run(args: argparse.Namespace) -> int:
 
 
 def _report_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("runs", type=Path, nargs="+", metavar="RUN_DIR",
+    p.add_argument("runs", type=Path, nargs="*", metavar="RUN_DIR",
                    help="seed folders, experiment folders or a folder of experiments")  # fmt: skip
+    p.add_argument("--suite", type=Path, nargs="+", default=None, metavar="RESULT.json",
+                   help="`dagcraft bench suite --out` results: the world-suite table and figure")  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("runs/report"))
     p.add_argument("--title", default="dagcraft experiments report")
 
@@ -389,7 +391,7 @@ def _report(args: argparse.Namespace) -> int:
     from dagcraft.report import build_report
 
     try:
-        path = build_report(args.runs, args.out, title=args.title)
+        path = build_report(args.runs, args.out, title=args.title, suites=args.suite)
     except ValueError as exc:
         log.error("report: %s", exc)
         return 1

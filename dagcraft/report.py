@@ -510,9 +510,12 @@ def draw_figures(
 
 # ---- the report ------------------------------------------------------------------------------------
 def build_report(paths: list[Path], out: Path, *, title: str = "dagcraft experiments report",
-                 min_episodes: int = MIN_EPISODES) -> Path:  # fmt: skip
-    """Read the recordings, write ``report.md``, ``report.json`` and the PNGs under ``out``."""
+                 min_episodes: int = MIN_EPISODES, suites: list[Path] | None = None) -> Path:  # fmt: skip
+    """Read the recordings, write ``report.md``, ``report.json`` and the PNGs under ``out``;
+    ``suites``: ``dagcraft bench suite`` results, drawn as the world-suite section."""
     out = Path(out)
+    if not paths:  # a report of suite results only
+        return build_suite_report(suites or [], out, title=title)
     runs = [load_run(d) for d in find_runs(list(paths))]
     groups = group_runs(runs)
     subtasks = list(dict.fromkeys(s for r in runs for s in r.subtasks))
@@ -565,6 +568,119 @@ def build_report(paths: list[Path], out: Path, *, title: str = "dagcraft experim
     ]
     for name, path in figs.items():
         parts += [f"### {captions[name]}", "", f"![{name}]({path.name})", ""]
+    if suites:
+        parts += suite_section(load_suite(suites), out)
     report = out / "report.md"
     report.write_text("\n".join(parts))
     return report
+
+
+def suite_section(results: list[dict], out: Path) -> list[str]:
+    png = draw_suite(results, Path(out) / "suite.png")
+    return ["## The world suite (`dagcraft bench suite`)", "",
+            "Steps to 90% goal over the last 1,000 episodes (first goal, fresh-episode goal rate); "
+            "`—`: not within the run's budget.", "", suite_markdown(results), "",
+            f"![suite]({png.name})", ""]  # fmt: skip
+
+
+def build_suite_report(suites: list[Path], out: Path, *, title: str) -> Path:
+    if not suites:
+        raise ValueError("nothing to report: give run folders or --suite results")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = out / "report.md"
+    report.write_text("\n".join([f"# {title}", "", *suite_section(load_suite(suites), out)]))
+    return report
+
+
+# ---- the world suite (dagcraft bench suite results) --------------------------------------------
+def load_suite(paths: list[Path]) -> list[dict]:
+    """``dagcraft bench suite --out`` JSON files, one per commander/config."""
+    out = []
+    for p in paths:
+        data = json.loads(Path(p).read_text())
+        if data.get("benchmark") != "suite":
+            raise ValueError(f"{p}: not a `dagcraft bench suite` result")
+        out.append(data)
+    return out
+
+
+def suite_label(result: dict) -> str:
+    backend = result.get("backend", "")
+    return (
+        f"{result['config']} ({backend})"
+        if backend and backend not in result["config"]
+        else result["config"]
+    )
+
+
+def suite_markdown(results: list[dict]) -> str:
+    """One row per world, one column per result: steps to 90% goal (first goal, fresh-episode
+    goal rate); '—' where the goal was not reached within the budget."""
+    worlds = list(dict.fromkeys(r["world"] for res in results for r in res["runs"]))
+    meta = {r["world"]: r for res in results for r in res["runs"]}
+    header = ["world", "agents", "layers", "traps", *(suite_label(r) for r in results)]
+    rows = []
+    for w in worlds:
+        m = meta[w]
+        cells = [w, str(m["agents"]), str(m["depth"]), str(m["traps"])]
+        for res in results:
+            runs = [r for r in res["runs"] if r["world"] == w]
+            if not runs:
+                cells.append("")
+                continue
+            g90 = [r["steps_to_goal90"] for r in runs]
+            first = [r["steps_to_first_goal"] for r in runs]
+            ev = [r["goal_eval_rate"] for r in runs if r["goal_eval_rate"] is not None]
+            cell = step_cell(g90)
+            cell += f" (first {step_cell(first)}" + (f", fresh {np.mean(ev):.2f})" if ev else ")")
+            cells.append(cell)
+        rows.append(cells)
+    summary = ["**goal90 reached**", "", "", ""] + [
+        f"**{res['summary']['goal90_reached']}/{res['summary']['runs']}**" for res in results
+    ]
+    return md_table(header, [*rows, summary])
+
+
+def draw_suite(results: list[dict], out: Path) -> Path:
+    """Steps to 90% goal per world (log scale), one bar per result; a hatched bar at the
+    budget where a run never got there."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    worlds = list(dict.fromkeys(r["world"] for res in results for r in res["runs"]))
+    fig, ax = plt.subplots(figsize=(max(7, 0.9 * len(worlds) + 2), 3.8))
+    width = 0.8 / max(1, len(results))
+    colors = _colors(len(results))
+    for i, res in enumerate(results):
+        xs, ys, missed = [], [], []
+        for j, w in enumerate(worlds):
+            runs = [r for r in res["runs"] if r["world"] == w]
+            if not runs:
+                continue
+            got = [r["steps_to_goal90"] for r in runs if r["steps_to_goal90"] is not None]
+            x = j - 0.4 + width * (i + 0.5)
+            if got:
+                xs.append(x)
+                ys.append(float(np.mean(got)))
+            else:
+                missed.append(x)
+        ax.bar(xs, ys, width, color=colors[i], label=suite_label(res))
+        if missed:
+            ax.bar(missed, [res["max_steps"]] * len(missed), width, color="none",
+                   edgecolor=colors[i], hatch="//", linewidth=0.8)  # fmt: skip
+    ax.set_xticks(range(len(worlds)))
+    ax.set_xticklabels(worlds, rotation=35, ha="right", fontsize=7)
+    ax.set_yscale("log")
+    ax.set_ylabel("env steps to 90% goal")
+    ax.set_title("Which commander gets every world of the suite to its goal, and how fast?")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, frameon=False)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=80)
+    plt.close(fig)
+    return out
