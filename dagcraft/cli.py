@@ -219,11 +219,12 @@ def _train(args: argparse.Namespace) -> int:
     finally:
         for sink in sinks:
             sink.close()
+    from dagcraft.summary import summary_lines
+
     s = trainer.history[-1] if trainer.history else None
-    log.info("done: %d updates, %d env steps, %.0f s; checkpoint %s", trainer.learner.updates,
-             trainer.learner_driver.env_steps, trainer.wall_s, trainer.checkpoint_path)  # fmt: skip
     if s is not None:
         log.info("final completion: %s", {k: round(v, 3) for k, v in s["completion"].items()})
+    print("\n".join(["", *summary_lines(s, trainer.spec, trainer.run_dir, cfg.name)]), flush=True)
     return 0
 
 

@@ -166,6 +166,23 @@ def up(cfg: ServiceConfig, *, connect: str | None = None, ready_timeout_s: float
             return 130
         finally:
             _stop_all(procs)
+            _print_summary(cfg)
+
+
+def _print_summary(cfg: ServiceConfig) -> None:
+    """What the run did, where its recording is and how to look at it (after every service
+    stopped, so the recording is closed)."""
+    from dagcraft.summary import last_stats, summary_lines
+    from dagcraft.world import load_world
+
+    try:
+        spec = load_world(cfg.train_config().world)
+        lines = summary_lines(last_stats(cfg.directory), spec, cfg.directory, cfg.run_id,
+                              cfg.dashboard_port if cfg.dashboard_port and cfg.dashboard_port > 0 else 9180)  # fmt: skip
+    except Exception as exc:  # a summary is never worth a failed run
+        log.debug("no summary: %s", exc)
+        return
+    print("\n".join(["", *lines]), flush=True)
 
 
 def _restarted(m: Member, cfg: ServiceConfig) -> Member:

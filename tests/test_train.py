@@ -24,7 +24,7 @@ STATS_KEYS = {
     "explained_variance", "td_error_mean", "td_error_var", "update_seconds", "samples",
     "env_steps", "episodes", "completion", "goal_success_rate", "mean_episode_return",
     "env_steps_per_s", "rollout_seconds", "policy_lag", "wall_s", "llm_queries",
-    "staleness_resets", "mean_env_reward", "time",
+    "staleness_resets", "mean_env_reward", "time", "first_goal", "steps_to_goal90",
 }  # fmt: skip
 # keys that depend on the wall clock, not on the computation
 TIMING_KEYS = {"update_seconds", "env_steps_per_s", "rollout_seconds", "wall_s", "time"}
@@ -201,3 +201,17 @@ def test_evaluate_reports_rates(runs):
         for parent in spec.prerequisites(name):  # no item without its prerequisites
             assert rate <= out["completion"][parent]
     assert out["goal_rate"] == out["completion"]["gold"]
+
+
+def test_the_end_of_run_summary_says_where_things_are(runs, tmp_path):
+    from dagcraft.summary import summary_lines
+
+    cfg, trainer, stats = runs["hrl_oracle"]
+    (Path(cfg.run_dir) / "segment-000.mcap").write_bytes(b"")  # as a recording would be named
+    lines = summary_lines(stats[-1], trainer.spec, Path(cfg.run_dir), cfg.name)
+    text = "\n".join(lines)
+    assert f"{UPDATES} updates" in text and "goal (gold): first reached not yet" in text
+    assert f"dashboard {Path(cfg.run_dir) / 'segment-000.mcap'}" in text
+    assert summary_lines(None, trainer.spec, tmp_path, "x") == [
+        "Run x: no update was made (see the log above)."
+    ]

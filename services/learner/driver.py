@@ -164,7 +164,10 @@ class LearnerDriver:
         self.wall_s += dt
         finish_stats(stats, self.tracker, ro, self.env_steps, dt, self.wall_s)
         real = ro.masks
+        goal = self.spec.goal_subtasks[0] if self.spec.goal_subtasks else None
         stats.update(
+            first_goal=self.tracker.first_reach.get(goal) if goal else None,
+            steps_to_goal90=self.tracker.steps_to_goal90,
             policy_lag=lag,
             rollout_seconds=ro.collect_s,
             llm_queries=ro.commander_queries,
