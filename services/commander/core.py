@@ -149,8 +149,9 @@ class RandomFeasibleBackend(Backend):
 
 class ScriptedWeights(Backend):
     """The Mixing Board's programmed commander: a fixed priority hierarchy from the DAG, so the
-    loop runs with no LLM. A target's logit is ``top - step * depth`` (:func:`target_depths`),
-    so deeper targets get lower logits than their prerequisites. In the default world (top 3,
+    loop runs with no LLM. A target's logit is ``max(top - step * depth, 0)``
+    (:func:`target_depths`), so deeper targets get lower logits than their prerequisites, and
+    a target that serves nothing the goal needs (a trap) gets ``-top``, the lowest. In the default world (top 3,
     step 0.5, tau 0.5) the softmax weights are about 2.42 for each root target, 0.89 one layer
     down, 0.33 two down, ...: the thesis's Qwen profile (wood = stone 2.33, workbench 1.51,
     iron 0.38). The reply is rendered as JSON under the current display names, so it goes
@@ -163,7 +164,9 @@ class ScriptedWeights(Backend):
 
     def __init__(self, spec: WorldSpec, top: float = 3.0, step: float = 0.5):
         super().__init__(spec)
-        self.logits = top - step * target_depths(spec).astype(np.float64)
+        honest = np.maximum(top - step * target_depths(spec).astype(np.float64), 0.0)
+        useful = np.array([any(s in spec.goal_relevant for s in t.subtasks) for t in spec.targets])
+        self.logits = np.where(useful, honest, -top)  # a trap: the lowest priority there is
         self.calls = 0
         self._records: list[QueryRecord] = []
 
