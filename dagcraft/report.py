@@ -606,26 +606,30 @@ def load_suite(paths: list[Path]) -> list[dict]:
 
 
 def suite_label(result: dict) -> str:
-    backend = result.get("backend", "")
-    return (
-        f"{result['config']} ({backend})"
-        if backend and backend not in result["config"]
-        else result["config"]
+    """ "HRL + oracle", "Mixing + scripted", "Sparse": the mode and who commanded."""
+    mode = {"hrl": "HRL", "mixing": "Mixing", "sparse": "Sparse"}.get(
+        result["mode"], result["mode"]
     )
+    backend = result.get("backend", "")
+    return mode if result["mode"] == "sparse" or not backend else f"{mode} + {backend}"
+
+
+def _world_label(row: dict) -> str:
+    return Path(row["file"]).stem if row.get("file") else row["world"]
 
 
 def suite_markdown(results: list[dict]) -> str:
     """One row per world, one column per result: steps to 90% goal (first goal, fresh-episode
     goal rate); '—' where the goal was not reached within the budget."""
-    worlds = list(dict.fromkeys(r["world"] for res in results for r in res["runs"]))
-    meta = {r["world"]: r for res in results for r in res["runs"]}
+    worlds = list(dict.fromkeys(_world_label(r) for res in results for r in res["runs"]))
+    meta = {_world_label(r): r for res in results for r in res["runs"]}
     header = ["world", "agents", "layers", "traps", *(suite_label(r) for r in results)]
     rows = []
     for w in worlds:
         m = meta[w]
         cells = [w, str(m["agents"]), str(m["depth"]), str(m["traps"])]
         for res in results:
-            runs = [r for r in res["runs"] if r["world"] == w]
+            runs = [r for r in res["runs"] if _world_label(r) == w]
             if not runs:
                 cells.append("")
                 continue
@@ -650,14 +654,14 @@ def draw_suite(results: list[dict], out: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    worlds = list(dict.fromkeys(r["world"] for res in results for r in res["runs"]))
+    worlds = list(dict.fromkeys(_world_label(r) for res in results for r in res["runs"]))
     fig, ax = plt.subplots(figsize=(max(7, 0.9 * len(worlds) + 2), 3.8))
     width = 0.8 / max(1, len(results))
     colors = _colors(len(results))
     for i, res in enumerate(results):
         xs, ys, missed = [], [], []
         for j, w in enumerate(worlds):
-            runs = [r for r in res["runs"] if r["world"] == w]
+            runs = [r for r in res["runs"] if _world_label(r) == w]
             if not runs:
                 continue
             got = [r["steps_to_goal90"] for r in runs if r["steps_to_goal90"] is not None]
