@@ -166,6 +166,7 @@ class WorldSpec:
     normalize_positions: bool
     d_max: float
     decay_trigger: str | None = None  # shaping.decay_trigger as written (None: derived)
+    shaping_distance: str = "euclidean"  # shaping.distance: "euclidean" (eq. 23) or "path"
     source_yaml: str = field(default="", repr=False, compare=False)
     source: str = field(default="<string>", compare=False)
 
@@ -224,6 +225,34 @@ class WorldSpec:
         for g in self.goal_subtasks:
             out |= self.prerequisites(g)
         return frozenset(out)
+
+    @cached_property
+    def path_distances(self) -> np.ndarray:
+        """(targets, height, width) float32: the number of moves from each cell to each target's
+        zone with the crossing open (4-connected; 0 inside the zone; river cells and cells that
+        cannot reach it get one more than the farthest reachable cell). The enemy's row is
+        unused (it moves: its potential stays Euclidean). ``shaping.distance: path`` makes the
+        shaping potential ``d_max - path distance``, so it points the way around the river."""
+        passable = passable_cells(self, crossing_open=True)
+        zones = {z.name: z for z in self.zones}
+        out = np.zeros((len(self.targets), self.height, self.width), np.float32)
+        for t in self.targets:
+            if t.name not in zones:
+                continue
+            dist = np.full((self.height, self.width), -1, np.int64)
+            todo = deque()
+            for x, y in zones[t.name].rect.cells():
+                dist[y, x] = 0
+                todo.append((x, y))
+            while todo:
+                x, y = todo.popleft()
+                for nx, ny in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
+                    if (nx, ny) in passable and dist[ny, nx] < 0:
+                        dist[ny, nx] = dist[y, x] + 1
+                        todo.append((nx, ny))
+            far = dist.max() + 1
+            out[t.index] = np.where(dist < 0, far, dist)
+        return out
 
     def still_needed(self, bits: int) -> set[str]:
         """The subtasks whose item the goal still needs, given the inventory ``bits``: the goal's
@@ -636,7 +665,12 @@ def parse_world(doc: Located) -> WorldSpec:
     normalize = r.boolean(
         obs.get("normalize_positions", True), ("observation", "normalize_positions")
     )
-    shaping = r.mapping(top.get("shaping", {}), ("shaping",), {"d_max", "decay_trigger"})
+    shaping = r.mapping(
+        top.get("shaping", {}), ("shaping",), {"d_max", "decay_trigger", "distance"}
+    )
+    distance = shaping.get("distance", "euclidean")
+    if distance not in ("euclidean", "path"):
+        raise r.fail(("shaping", "distance"), f"must be 'euclidean' or 'path', got {distance!r}")
     d_max = r.number(
         shaping.get("d_max", math.ceil(math.hypot(width, height))), ("shaping", "d_max"), lo=1.0
     )
@@ -668,6 +702,7 @@ def parse_world(doc: Located) -> WorldSpec:
         normalize_positions=normalize,
         d_max=d_max,
         decay_trigger=decay_trigger,
+        shaping_distance=distance,
         source_yaml=doc.text,
         source=doc.source,
     )

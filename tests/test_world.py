@@ -445,3 +445,24 @@ def test_the_bottleneck_is_derived_from_the_world():
     assert named.bottleneck == "ore"
     bad = TINY.replace("subtasks:\n", "shaping: {decay_trigger: bridge}\nsubtasks:\n")
     assert_error(bad, line_of(bad, "shaping:"), "shaping.decay_trigger", "not a subtask")
+
+
+def test_path_distance_points_the_way_around_the_river():
+    """``shaping.distance: path``: the potential counts the moves around the river, so from the
+    near bank the way to a far target leads through the crossing, not along the water."""
+    spec = load_world()
+    assert spec.shaping_distance == "euclidean"  # the thesis's eq. 23 by default
+    text = THESIS.replace("shaping:\n  d_max: 85.0", "shaping:\n  d_max: 85.0\n  distance: path")
+    path = parse_world_text(text, SRC)
+    assert path.shaping_distance == "path"
+    d = path.path_distances[path.target_index["gold"]]
+    gold = next(z for z in path.zones if z.name == "gold").rect
+    assert d[gold.y, gold.x] == 0
+    # beside the crossing (x 27, y 29) vs the same distance up the bank (x 27, y 10)
+    assert d[29, 27] < d[10, 27] and d[29, 27] == pytest.approx(55 - 27, abs=2)
+    assert d[0, 28] > d.max() - 1  # a river cell: one more than the farthest reachable
+    bad = THESIS.replace(
+        "shaping:\n  d_max: 85.0", "shaping:\n  d_max: 85.0\n  distance: manhattan"
+    )
+    with pytest.raises(ConfigError, match="distance"):
+        parse_world_text(bad, SRC)

@@ -21,7 +21,7 @@ from dagcraft.services.sim.core import N_ACTIONS, CraftSim
 from dagcraft.services.sim.options import OptionController, Requests
 from dagcraft.services.sim.planner import GoalPlanner
 from dagcraft.services.sim.shaping import potential
-from dagcraft.world import WorldSpec
+from dagcraft.world import ENEMY_TARGET, WorldSpec
 
 # answer(requests) -> (env_ids, request_ids, options (k, A)) or None when the answer comes later
 Answerer = Callable[[Requests], tuple[np.ndarray, np.ndarray, np.ndarray] | None]
@@ -55,6 +55,8 @@ class SimWorker:
         if self.mixing:
             self.set_weights(np.full(len(spec.targets), 1.0))
         self._opt_target = np.array([o.target for o in spec.options], np.intp)
+        self._path = spec.path_distances.reshape(-1) if spec.shaping_distance == "path" else None
+        self._enemy_target = spec.target_index.get(ENEMY_TARGET, -1)
         self._opt_idle = np.array([o.is_idle for o in spec.options], bool)
         self.answer: Answerer | None = None
         # called before every step with "are all envs paused?": a service applies the answers
@@ -76,8 +78,22 @@ class SimWorker:
         self.sim.build_obs()
 
     def _goal_potentials(self, goals: np.ndarray) -> np.ndarray:
-        tx, ty = self.sim.target_xy(goals)
-        return potential(self.sim.x, self.sim.y, tx, ty, self.spec.d_max)
+        return self._target_potentials(goals)
+
+    def _target_potentials(self, targets: np.ndarray) -> np.ndarray:
+        """Phi toward each agent's target (N, A): ``d_max`` minus the Euclidean distance to its
+        position (eq. 23), or with ``shaping.distance: path`` minus the moves to its zone
+        around the river (the enemy, which moves, stays Euclidean)."""
+        sim = self.sim
+        tx, ty = sim.target_xy(targets)
+        phi = potential(sim.x, sim.y, tx, ty, self.spec.d_max)
+        if self._path is not None:
+            h, w = self.spec.height, self.spec.width
+            safe = np.maximum(targets, 0)
+            moves = self._path[(safe * h + sim.y) * w + sim.x]
+            zoned = targets != self._enemy_target
+            phi = np.where(zoned, np.float32(self.spec.d_max) - moves, phi)
+        return phi
 
     # ---- commander link ----------------------------------------------------------------------
     def apply_answer(
@@ -88,8 +104,7 @@ class SimWorker:
         return n
 
     def _potentials(self, options: np.ndarray) -> np.ndarray:
-        tx, ty = self.sim.target_xy(self._opt_target[options])
-        return potential(self.sim.x, self.sim.y, tx, ty, self.spec.d_max)
+        return self._target_potentials(self._opt_target[options])
 
     # ---- rollout -----------------------------------------------------------------------------
     def collect(self, num_steps: int | None = None) -> Rollout:
