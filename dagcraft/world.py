@@ -230,18 +230,23 @@ class WorldSpec:
     def path_distances(self) -> np.ndarray:
         """(targets, height, width) float32: the number of moves from each cell to each target's
         zone with the crossing open (4-connected; 0 inside the zone; river cells and cells that
-        cannot reach it get one more than the farthest reachable cell). The enemy's row is
-        unused (it moves: its potential stays Euclidean). ``shaping.distance: path`` makes the
-        shaping potential ``d_max - path distance``, so it points the way around the river."""
+        cannot reach it get one more than the farthest reachable cell); the enemy's row counts
+        the moves to its home (inside its territory the shaping follows the enemy itself).
+        ``shaping.distance: path`` makes the potential ``d_max - path distance``, so it points
+        the way around the river."""
         passable = passable_cells(self, crossing_open=True)
         zones = {z.name: z for z in self.zones}
         out = np.zeros((len(self.targets), self.height, self.width), np.float32)
         for t in self.targets:
-            if t.name not in zones:
+            if t.name in zones:
+                sources = zones[t.name].rect.cells()
+            elif t.name == ENEMY_TARGET and self.enemy is not None:
+                sources = [tuple(self.enemy.home)]
+            else:
                 continue
             dist = np.full((self.height, self.width), -1, np.int64)
             todo = deque()
-            for x, y in zones[t.name].rect.cells():
+            for x, y in sources:
                 dist[y, x] = 0
                 todo.append((x, y))
             while todo:

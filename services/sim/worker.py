@@ -57,6 +57,12 @@ class SimWorker:
         self._opt_target = np.array([o.target for o in spec.options], np.intp)
         self._path = spec.path_distances.reshape(-1) if spec.shaping_distance == "path" else None
         self._enemy_target = spec.target_index.get(ENEMY_TARGET, -1)
+        self._territory = None
+        if self._path is not None and spec.enemy is not None:
+            terr = np.zeros(spec.height * spec.width, bool)
+            for cx, cy in spec.enemy.territory.cells():
+                terr[cy * spec.width + cx] = True
+            self._territory = terr
         self._opt_idle = np.array([o.is_idle for o in spec.options], bool)
         self.answer: Answerer | None = None
         # called before every step with "are all envs paused?": a service applies the answers
@@ -91,8 +97,10 @@ class SimWorker:
             h, w = self.spec.height, self.spec.width
             safe = np.maximum(targets, 0)
             moves = self._path[(safe * h + sim.y) * w + sim.x]
-            zoned = targets != self._enemy_target
-            phi = np.where(zoned, np.float32(self.spec.d_max) - moves, phi)
+            use = targets != self._enemy_target
+            if self._territory is not None:  # outside its territory: the way to the enemy's home
+                use |= ~self._territory[sim.y * w + sim.x]
+            phi = np.where(use, np.float32(self.spec.d_max) - moves, phi)
         return phi
 
     # ---- commander link ----------------------------------------------------------------------
