@@ -2,7 +2,9 @@
 
 For the shared inventory and the current weight vector ``w`` (one weight per target), agent
 i's goal is ``argmax_{j in F_i(x)} R_base_j * w_j`` (eq. 17), where ``F_i(x)`` are the targets
-with a feasible subtask agent i is responsible for. Cooperative override, taking the agents
+with a feasible subtask agent i is responsible for (on the goal's path: one the goal still
+needs, ``WorldSpec.still_needed``; in a world where no item is ever lost that is every feasible
+one, as in the thesis's). Cooperative override, taking the agents
 from the best-scoring down: when an agent's goal is a cooperative target (one of its subtasks
 names several responsible agents, like the thesis's workbench, bridge and enemy), every agent
 not yet placed for which that target is feasible is pulled to it too (with two agents: the
@@ -21,10 +23,16 @@ class GoalPlanner:
     def __init__(self, spec: WorldSpec):
         self.spec = spec
         n_inv, a, t = 1 << len(spec.items), spec.n_agents, len(spec.targets)
-        # feasible[bits, agent, target]: a subtask of the target is available to the agent
+        # feasible[bits, agent, target]: a subtask of the target is available to the agent and,
+        # if it is on the goal's path, still needed (an input a trap used up is not made again
+        # unless something missing needs it); traps stay candidates: weighing them is the
+        # commander's call
         feasible = np.zeros((n_inv, a, t), bool)
         for bits in range(n_inv):
+            needed = spec.still_needed(bits)
             for sub in spec.available(bits):
+                if sub.name in spec.goal_relevant and sub.name not in needed:
+                    continue
                 ti = spec.target_index[sub.target]
                 for agent in sub.agents:
                     feasible[bits, agent, ti] = True
