@@ -88,3 +88,4 @@ subtasks:
   terminal: true
 idle_option: IDLE
 observation: {inventory_slots: 10, normalize_positions: true}
+shaping: {distance: path}

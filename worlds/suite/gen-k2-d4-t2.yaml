@@ -126,3 +126,4 @@ subtasks:
   consumes: [pulley]
 idle_option: IDLE
 observation: {inventory_slots: 10, normalize_positions: true}
+shaping: {distance: path}

@@ -154,3 +154,4 @@ subtasks:
   consumes: [salt]
 idle_option: IDLE
 observation: {inventory_slots: 14, normalize_positions: true}
+shaping: {distance: path}

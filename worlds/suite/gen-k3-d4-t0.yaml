@@ -103,3 +103,4 @@ subtasks:
   terminal: true
 idle_option: IDLE
 observation: {inventory_slots: 10, normalize_positions: true}
+shaping: {distance: path}

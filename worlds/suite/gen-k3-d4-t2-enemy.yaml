@@ -141,3 +141,4 @@ subtasks:
   consumes: [clay]
 idle_option: IDLE
 observation: {inventory_slots: 11, normalize_positions: true}
+shaping: {distance: path}

@@ -119,3 +119,4 @@ subtasks:
   consumes: [glue]
 idle_option: IDLE
 observation: {inventory_slots: 11, normalize_positions: true}
+shaping: {distance: path}

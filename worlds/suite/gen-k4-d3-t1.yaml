@@ -74,3 +74,4 @@ subtasks:
   requires: [chisel]
 idle_option: IDLE
 observation: {inventory_slots: 10, normalize_positions: true}
+shaping: {distance: path}

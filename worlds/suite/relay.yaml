@@ -44,3 +44,4 @@ subtasks:
   - {name: chalice, option: LIFT_CHALICE,   target: vault,  produces: chalice, reward: 15.0, agents: [0],   requires: [beast], terminal: true}
 idle_option: WAIT
 observation: {inventory_slots: 10, normalize_positions: true}
+shaping: {distance: path}     # moves around the river, not the straight line (docs/worlds.md)
