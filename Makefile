@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: run test test-slow lint format proto bench install clean
+.PHONY: run test test-slow test-compose image base-image prometheus-image lint format proto bench install clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -28,10 +28,30 @@ test: install
 	$(BIN)/python scripts/gen_proto.py --check
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -m "not slow"
+	$(BIN)/python -m pytest -m "not slow and not compose"
 
 test-slow: install
-	$(BIN)/python -m pytest -m slow
+	$(BIN)/python -m pytest -m "slow and not compose"
+
+## Docker: the dagcraft image built offline from a wheelhouse made here (the build needs no
+## network). BASE_IMAGE=dagcraft-base:bookworm where python:3.11-slim cannot be pulled.
+BASE_IMAGE ?= python:3.11-slim
+image: install
+	deploy/docker/wheelhouse.sh
+	docker build -q --build-arg BASE_IMAGE=$(BASE_IMAGE) -t dagcraft:latest .
+
+## a Debian base image from Debian's packages (debootstrap; root and a Docker engine)
+base-image:
+	deploy/docker/debian-base.sh dagcraft-base:bookworm
+
+## Prometheus from Debian's package (for docker-compose.local.yml)
+prometheus-image: base-image
+	docker build -q -f deploy/docker/prometheus.Dockerfile -t dagcraft-prometheus:local deploy/docker
+
+## the compose deployment end to end (CI): installs docker.io + debootstrap, starts dockerd,
+## builds the images offline, trains the default config to 90% goal in containers
+test-compose: install
+	deploy/docker/test-compose.sh
 
 lint: install
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

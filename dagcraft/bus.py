@@ -415,14 +415,19 @@ def _file_endpoints(value: Any, what: str, path: str) -> list[str]:
 
 
 def load_config_file(
-    path: str | os.PathLike[str], *, timeout_s: float | None = None
+    path: str | os.PathLike[str],
+    *,
+    timeout_s: float | None = None,
+    modes: tuple[str, ...] = ("client", "peer"),
 ) -> zenoh.Config:
     """A Zenoh config file (JSON5, e.g. ``deploy/zenoh/secure/client-sim.json5``: TLS,
     user/password) for a dagcraft session, held to the network rule.
 
     Refused (``ValueError`` naming the file and key, never its secrets): a file Zenoh cannot
     parse, one that does not set ``scouting/multicast/enabled`` to ``false`` (Zenoh's default is
-    on), a mode other than client/peer, a client without connect endpoints, an endpoint other
+    on), a mode not in ``modes`` (client/peer for a service; ``dagcraft router`` passes
+    ``("router",)``), a client without connect endpoints, a router without listen endpoints,
+    an endpoint other
     than ``tcp/``/``tls/HOST:PORT``, gossip without ``multihop: false``. ``timeout_s`` becomes
     ``connect/timeout_ms`` when the file sets none (how long open() keeps trying the router).
     """
@@ -443,13 +448,15 @@ def load_config_file(
     if gossip.get("enabled") is not False and gossip.get("multihop") is not False:
         raise ValueError(f"{path}: scouting/gossip: disable it, or set multihop to false")
     mode = get("mode")
-    if mode not in ("client", "peer"):
-        raise ValueError(f"{path}: mode must be 'client' or 'peer' for a dagcraft service, "
+    if mode not in modes:
+        raise ValueError(f"{path}: mode must be {' or '.join(map(repr, modes))} here, "
                          f"not {mode!r}")  # fmt: skip
     connect = _file_endpoints(get("connect/endpoints"), "connect/endpoints", path)
-    _file_endpoints(get("listen/endpoints"), "listen/endpoints", path)
+    listen = _file_endpoints(get("listen/endpoints"), "listen/endpoints", path)
     if mode == "client" and not connect:
         raise ValueError(f"{path}: a client needs connect/endpoints (its router)")
+    if mode == "router" and not listen:
+        raise ValueError(f"{path}: a router needs listen/endpoints")
     if timeout_s is not None and get("connect/timeout_ms") is None:
         cfg.insert_json5("connect/timeout_ms", str(max(1, round(timeout_s * 1000))))
     return cfg
@@ -540,7 +547,9 @@ def _open(config: zenoh.Config, what: str) -> zenoh.Session:
 class Router:
     """A Zenoh router in this process (a session in ``router`` mode) on one TCP endpoint.
 
-    ``Router()`` listens on ``tcp/127.0.0.1:<free port>``; ``Router(7447)`` on a fixed port.
+    ``Router()`` listens on ``tcp/127.0.0.1:<free port>``; ``Router(7447)`` on a fixed port;
+    ``Router(listen="tcp/0.0.0.0:7447")`` on any endpoint (a container's router, no gossip);
+    ``Router(config=load_config_file(path, modes=("router",)))`` from a checked file.
     Gossip scouting is on (multihop off) when the host is loopback, so peer-mode buses can find
     each other through it; client-mode buses need no gossip.
     """
@@ -552,17 +561,27 @@ class Router:
         host: str = DEFAULT_HOST,
         gossip: bool | None = None,
         extra: Mapping[str, Any] | None = None,
+        listen: str | None = None,
+        config: zenoh.Config | None = None,
     ) -> None:
-        self.port: int = int(port) if port else free_port(host)
-        self.endpoint: str = endpoint(self.port, host)
-        if gossip is None:
-            gossip = _is_loopback(self.endpoint)
-        self.config_text: str = config_json(
-            mode="router", listen=[self.endpoint], gossip=gossip, extra=extra
-        )
-        self._session: zenoh.Session | None = _open(
-            zenoh.Config.from_json5(self.config_text), f"router on {self.endpoint}"
-        )
+        if config is not None:  # a checked file (load_config_file(..., modes=("router",)))
+            self.endpoint = _file_endpoints(
+                json.loads(config.get_json("listen/endpoints")), "listen/endpoints", "config"
+            )[0]
+            self.config_text = str(config)
+        else:
+            if listen is not None:  # "tcp/HOST:PORT"
+                self.endpoint = check_endpoint(listen)
+            else:
+                self.endpoint = endpoint(int(port) if port else free_port(host), host)
+            if gossip is None:
+                gossip = _is_loopback(self.endpoint)
+            self.config_text = config_json(
+                mode="router", listen=[self.endpoint], gossip=gossip, extra=extra
+            )
+            config = zenoh.Config.from_json5(self.config_text)
+        self.port: int = int(self.endpoint.rsplit(":", 1)[1])
+        self._session: zenoh.Session | None = _open(config, f"router on {self.endpoint}")
         logger.debug("Zenoh router listening on %s", self.endpoint)
 
     @property

@@ -556,6 +556,59 @@ def _bench_soak(args: argparse.Namespace) -> int:
     return run_from_args(args, json_out=args.json)
 
 
+def _router_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--listen", default="tcp/127.0.0.1:7447",
+                   help="tcp/HOST:PORT to listen on (tcp/0.0.0.0:7447 in a container; "
+                        "default %(default)s)")  # fmt: skip
+    g.add_argument("--config", type=Path, default=None,
+                   help="a Zenoh router config file (JSON5), held to the network rule: "
+                        "multicast scouting off, listen endpoints named")  # fmt: skip
+
+
+def _router(args: argparse.Namespace) -> int:
+    """A standalone Zenoh router (a Python session in router mode) until SIGINT/SIGTERM."""
+    import signal
+    import threading
+
+    from dagcraft.bus import Router, load_config_file
+
+    if args.config is not None:
+        router = Router(config=load_config_file(args.config, modes=("router",)))
+    else:
+        router = Router(listen=args.listen)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"dagcraft router: listening on {router.endpoint}", flush=True)
+    with router:
+        stop.wait()
+    print("dagcraft router: stopped", flush=True)
+    return 0
+
+
+def _health_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--service", required=True, help="service name (monitor, learner, sim-0, ...)")
+    p.add_argument("--dir", default=None,
+                   help="the services' health directory (default $DAGCRAFT_HEALTH_DIR)")  # fmt: skip
+    p.add_argument("--max-age", type=float, default=10.0,
+                   help="seconds a heartbeat stays fresh (default %(default)s)")  # fmt: skip
+
+
+def _health(args: argparse.Namespace) -> int:
+    import os
+
+    from dagcraft import health
+
+    directory = args.dir or os.environ.get(health.ENV)
+    if not directory:
+        print(f"dagcraft health: give --dir or set ${health.ENV}", file=sys.stderr)
+        return 2
+    ok, why = health.check(directory, args.service, max_age_s=args.max_age)
+    print(why, file=sys.stdout if ok else sys.stderr)
+    return 0 if ok else 1
+
+
 COMMANDS: tuple[Command, ...] = (
     Command("demo", "a short random-action simulation rendered to a GIF (no training)",
             lambda p: _render_args(p, "runs/demo/episode.gif", full=False),
@@ -571,6 +624,10 @@ COMMANDS: tuple[Command, ...] = (
             _train_args, _train),
     Command("up", "run the services (router, monitor, commander, learner, sims) as processes",
             _up_args, _up),
+    Command("router", "a standalone Zenoh router (the project's safe config)",
+            _router_args, _router),
+    Command("health", "is a service alive? (its last heartbeat file; for healthchecks)",
+            _health_args, _health),
     Command("dashboard", "the dashboard of a recording (an MCAP file)", _dashboard_args, _dashboard),
     Command("mcap", "inspect or repair recordings", sub=(
         Command("info", "topics, message counts, time range",
@@ -613,15 +670,19 @@ def _add(subparsers, cmd: Command, depth: int) -> None:
         p.set_defaults(handler=cmd.run)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole parser, or with ``only`` a command's own (the others' argument builders import
+    what they describe, torch included: a healthcheck every few seconds must not pay for it)."""
     parser = argparse.ArgumentParser(prog="dagcraft", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
     for cmd in COMMANDS:
-        _add(sub, cmd, 1)
-    from dagcraft.finetune.cli import add_parser as add_finetune  # `dagcraft finetune ...`
+        if only is None or cmd.name == only:
+            _add(sub, cmd, 1)
+    if only is None or only == "finetune":
+        from dagcraft.finetune.cli import add_parser as add_finetune  # `dagcraft finetune ...`
 
-    add_finetune(sub)
+        add_finetune(sub)
     return parser
 
 
@@ -631,7 +692,8 @@ def main(argv: list[str] | None = None) -> int:
     if i is not None and argv[i] == "world" and (len(argv) == i + 1 or argv[i + 1] not in
                                                  ("show", "generate", "-h", "--help")):  # fmt: skip
         argv.insert(i + 1, "show")  # `dagcraft world FILE` as before
-    args = build_parser().parse_args(argv)
+    known = {c.name for c in COMMANDS} | {"finetune"}
+    args = build_parser(argv[i] if i is not None and argv[i] in known else None).parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

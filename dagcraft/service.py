@@ -23,7 +23,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from dagcraft import metrics, topics
+from dagcraft import health, metrics, topics
 from dagcraft.bus import Bus, warn_once
 from dagcraft.codec import header
 from dagcraft.config import TrainConfig, load_config
@@ -53,6 +53,9 @@ class ServiceConfig:
     """Learner: continue from the run directory's checkpoint."""
     heartbeat_s: float = 1.0
     """Seconds between heartbeats."""
+    health_dir: str | None = None
+    """Also write each heartbeat to <dir>/<service>.json, for ``dagcraft health`` (a container's
+    healthcheck); default ``$DAGCRAFT_HEALTH_DIR``, no file when neither is set."""
     max_policy_lag: int = 1
     """Sim: how many policy versions a rollout may lag behind (0: strictly on-policy)."""
     commander_timeout_s: float = 30.0
@@ -257,6 +260,16 @@ class ServiceContext:
             self.publish(topics.HEARTBEAT, msg, service=self.name)
         except Exception as exc:  # the bus is closing: a heartbeat is never worth a crash
             log.debug("%s: heartbeat not sent: %s", self.name, exc)
+            return
+        directory = self.cfg.health_dir or os.environ.get(health.ENV)
+        if directory:
+            try:
+                state = pb.Heartbeat.State.Name(msg.state).removeprefix("STATE_").lower()
+                health.write(directory, self.name, state=state, pid=msg.pid,
+                             policy_version=msg.policy_version)  # fmt: skip
+            except OSError as exc:
+                warn_once(log, (self.name, "health_file"), "%s: no health file in %s: %s",
+                          self.name, directory, exc)  # fmt: skip
 
     def _all_counters(self) -> dict[str, int]:
         """The service's own counters plus the bus's rejections by reason."""

@@ -30,11 +30,11 @@ scrape_configs:
     static_configs:
       - targets: ["learner:9102"]
 
-  # With more sim workers, list each one (sim-1:9104, sim-2:9105, ...).
+  # sim-1 runs with `--profile two-sims`; more workers: list each one (sim-2:9105, ...).
   - job_name: sim
     metrics_path: /metrics/
     static_configs:
-      - targets: ["sim:9103"]
+      - targets: ["sim:9103", "sim-1:9104"]
 
   - job_name: prometheus
     static_configs:
