@@ -32,7 +32,8 @@ ROOT = Path(__file__).resolve().parent.parent
 COMPOSE = ROOT / "docker-compose.yml"
 ZENOH_DIR = ROOT / "deploy" / "zenoh"
 PROMETHEUS = ROOT / "prometheus" / "prometheus.yml"
-DAGCRAFT_SERVICES = ("monitor", "commander", "learner", "sim")
+DAGCRAFT_SERVICES = ("monitor", "commander", "learner", "sim")  # started by default
+PROFILES = {"ollama": ["llm"], "ollama-pull": ["llm"], "sim-1": ["two-sims"]}
 ROUTER = "zenohd"
 LOOPBACK = "127.0.0.1"
 
@@ -47,17 +48,31 @@ def services() -> dict[str, dict[str, Any]]:
 
 
 def built_services() -> list[str]:
-    """The services whose image is built from this repository."""
-    return [name for name, svc in services().items() if "build" in svc]
+    """The services that run this repository's image."""
+    return [name for name, svc in services().items() if svc.get("image") == "dagcraft:latest"]
 
 
-def command(name: str) -> list[str]:
+def dagcraft_services(profiles: tuple[str, ...] = ()) -> list[str]:
+    """The dagcraft services (``python -m dagcraft.services...``) started with ``profiles``."""
+    return [n for n in built_services() if command(n)[:2] == ["python", "-m"]
+            and set(services()[n].get("profiles", [])) <= set(profiles)]  # fmt: skip
+
+
+def interpolate(value: str, env: dict[str, str] | None = None) -> str:
+    """Compose's ``${VAR:-default}`` / ``${VAR}`` with ``env`` (default: none set)."""
+    env = env or {}
+    return re.sub(r"\$\{(\w+)(?::-([^}]*))?\}",
+                  lambda m: env.get(m[1]) or (m[2] or ""), value)  # fmt: skip
+
+
+def command(name: str, env: dict[str, str] | None = None) -> list[str]:
     cmd = services()[name]["command"]
-    return shlex.split(cmd) if isinstance(cmd, str) else [str(c) for c in cmd]
+    cmd = shlex.split(cmd) if isinstance(cmd, str) else [str(c) for c in cmd]
+    return [interpolate(c, env) for c in cmd]
 
 
-def module_and_args(name: str) -> tuple[str, list[str]]:
-    cmd = command(name)
+def module_and_args(name: str, env: dict[str, str] | None = None) -> tuple[str, list[str]]:
+    cmd = command(name, env)
     assert cmd[:2] == ["python", "-m"], f"{name}: command {cmd} is not `python -m <module> ...`"
     return cmd[2], cmd[3:]
 
@@ -76,7 +91,7 @@ def _compose_cli() -> list[str] | None:
     return None
 
 
-@pytest.mark.parametrize("profile", [None, "llm"])
+@pytest.mark.parametrize("profile", [None, "llm", "two-sims"])
 def test_compose_config_is_valid(profile: str | None) -> None:
     cli = _compose_cli()
     if cli is None:
@@ -87,6 +102,26 @@ def test_compose_config_is_valid(profile: str | None) -> None:
     env = {**os.environ, "DAGCRAFT_TOKEN": "test-token"}  # required by the compose file
     proc = subprocess.run([*args, "config", "-q"], cwd=ROOT, capture_output=True, text=True,
                           timeout=60, check=False, env=env)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr or proc.stdout
+
+
+def test_local_override_is_valid_and_swaps_only_images() -> None:
+    """docker-compose.local.yml (no registry): the router from the dagcraft image on the same
+    generated config, Debian's Prometheus, Grafana left out; nothing else changes."""
+    local = yaml.safe_load((ROOT / "docker-compose.local.yml").read_text(encoding="utf-8"))
+    assert set(local["services"]) == {ROUTER, "prometheus", "grafana"}
+    zenohd = local["services"][ROUTER]
+    assert zenohd["image"] == "dagcraft:latest"
+    assert zenohd["command"] == ["dagcraft", "router", "--config", "/etc/zenoh/router.json5"]
+    assert local["services"]["prometheus"] == {"image": "dagcraft-prometheus:local"}
+    assert local["services"]["grafana"] == {"profiles": ["grafana"]}
+    cli = _compose_cli()
+    if cli is None:
+        pytest.skip("docker-compose is not installed (apt-get install docker-compose; CI has it)")
+    env = {**os.environ, "DAGCRAFT_TOKEN": "test-token"}
+    proc = subprocess.run([*cli, "-f", str(COMPOSE), "-f", str(ROOT / "docker-compose.local.yml"),
+                           "config", "-q"], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                          check=False, env=env)  # fmt: skip
     assert proc.returncode == 0, proc.stderr or proc.stdout
 
 
@@ -109,15 +144,38 @@ def test_every_dagcraft_service_gets_the_token_from_the_environment() -> None:
 
 
 def test_expected_services() -> None:
-    assert set(DAGCRAFT_SERVICES) <= set(built_services())
-    assert {ROUTER, "prometheus", "grafana", "ollama"} <= set(services())
-    assert services()[ROUTER]["image"] == "eclipse/zenoh:1.10.2"
-    for name in built_services():
-        assert services()[name]["image"] == "dagcraft:latest", name
-        assert services()[name]["build"] == ".", name
+    assert dagcraft_services() == list(DAGCRAFT_SERVICES)
+    assert dagcraft_services(("two-sims",)) == [*DAGCRAFT_SERVICES, "sim-1"]
+    assert {ROUTER, "prometheus", "grafana", "ollama", "runs-init"} <= set(services())
+    # built once, by the first service that runs the image (runs-init)
+    assert [n for n, s in services().items() if "build" in s] == ["runs-init"]
+    assert services()["runs-init"]["build"] == "."
 
 
-@pytest.mark.parametrize("name", DAGCRAFT_SERVICES)
+def test_pinned_images() -> None:
+    """Every image a registry serves names a version; only the local build is :latest."""
+    for name, svc in services().items():
+        image = svc["image"]
+        if image == "dagcraft:latest":
+            continue
+        repo, _, tag = image.rpartition(":")
+        assert repo and tag and tag != "latest", f"{name}: image {image} is not pinned"
+    assert services()[ROUTER]["image"] == "eclipse/zenoh:1.10.2"  # the Python package's version
+
+
+def test_restart_policies_and_healthchecks() -> None:
+    for name in dagcraft_services(("two-sims",)):
+        svc = services()[name]
+        assert svc["restart"] == "on-failure", name  # a crash restarts, a finished run stays down
+        bus_name = f"sim-{parse_service_args(name, module_and_args(name)[1]).worker}" if (
+            name.startswith("sim")) else name  # fmt: skip
+        assert svc["healthcheck"]["test"] == ["CMD", "dagcraft", "health", "--service", bus_name]
+        assert svc["environment"]["DAGCRAFT_HEALTH_DIR"] == "/tmp/dagcraft-health"
+    for name in (ROUTER, "prometheus", "grafana", "ollama"):
+        assert services()[name]["restart"] == "unless-stopped", name
+
+
+@pytest.mark.parametrize("name", [*DAGCRAFT_SERVICES, "sim-1"])
 def test_command_uses_only_real_flags(name: str) -> None:
     module, args = module_and_args(name)
     proc = subprocess.run(
@@ -143,32 +201,48 @@ def test_command_uses_only_real_flags(name: str) -> None:
 
 
 def test_module_names_match_services() -> None:
-    for name in DAGCRAFT_SERVICES:
+    for name in [*DAGCRAFT_SERVICES, "sim-1"]:
         module, _ = module_and_args(name)
-        assert module == f"dagcraft.services.{name}.service"
+        assert module == f"dagcraft.services.{name.split('-')[0]}.service"
 
 
-def test_sim_workers_agree() -> None:
-    cfgs = {name: parse_service_args(name, module_and_args(name)[1]) for name in built_services()}
+@pytest.mark.parametrize("profiles,env,n", [((), {}, 1),
+                                             (("two-sims",), {"DAGCRAFT_SIM_WORKERS": "2"}, 2)])
+def test_sim_workers_agree(profiles, env, n) -> None:
+    names = dagcraft_services(profiles)
+    cfgs = {name: parse_service_args(name, module_and_args(name, env)[1]) for name in names}
     counts = {cfg.sim_workers for cfg in cfgs.values()}
-    assert len(counts) == 1, f"--sim-workers differs between services: {counts}"
-    (n,) = counts
+    assert counts == {n}, f"--sim-workers differs between services: {counts}"
     sims = [name for name in cfgs if module_and_args(name)[0] == "dagcraft.services.sim.service"]
     assert sorted(cfgs[s].worker for s in sims) == list(range(n)), "one sim per --worker index"
     assert "--worker" in command("sim") and cfgs["sim"].worker == 0
+    # the config every service reads is one setting, the same for all
+    assert {c.config for c in cfgs.values()} == {"configs/hrl_oracle.yaml"}
+    others = {parse_service_args(m, module_and_args(m, {"DAGCRAFT_CONFIG": "configs/x.yaml"})[1]
+                                 ).config for m in names}  # fmt: skip
+    assert others == {"configs/x.yaml"}
 
 
 def test_startup_order() -> None:
-    for name in built_services():
-        assert ROUTER in depends_on(name), f"{name} must depend on {ROUTER}"
+    """The router and runs-init, then the monitor, then (once the monitor is healthy: its
+    recorder subscribed) the others, so the recording holds every message."""
+    mon = services()["monitor"]["depends_on"]
+    assert mon[ROUTER] == {"condition": "service_started"}
+    assert mon["runs-init"] == {"condition": "service_completed_successfully"}
+    for name in dagcraft_services(("two-sims",)):
         if name != "monitor":
-            assert "monitor" in depends_on(name), f"{name} must start after the monitor"
-    assert "monitor" not in depends_on("monitor")
+            assert services()[name]["depends_on"] == {"monitor": {"condition": "service_healthy"}}
 
 
 def test_run_volumes() -> None:
-    for name in ("learner", "monitor"):
+    for name in ("learner", "monitor", "runs-init"):
         assert "./runs:/app/runs" in services()[name].get("volumes", []), name
+    # a fresh clone has no ./runs: Docker makes it as root; runs-init gives runs/compose to the
+    # services' uid before any of them starts
+    init = services()["runs-init"]
+    assert init["user"] == "root" and init["network_mode"] == "none"
+    assert "chown" in " ".join(command("runs-init")) and "/app/runs/compose" in command(
+        "runs-init")[-1]  # fmt: skip
 
 
 def _host_ip(port: Any) -> str | None:
@@ -198,13 +272,28 @@ def test_private_network() -> None:
     assert net.get("driver", "bridge") == "bridge"
     assert not net.get("external")
     for name, svc in services().items():
+        if name == "runs-init":  # no network at all
+            assert svc["network_mode"] == "none"
+            continue
         assert "dagcraft" in svc.get("networks", []), f"{name} is not on the dagcraft network"
 
 
-def test_ollama_only_in_llm_profile() -> None:
-    assert services()["ollama"]["profiles"] == ["llm"]
-    others = [n for n, s in services().items() if n != "ollama" and s.get("profiles")]
-    assert not others, f"services under a profile (not started by default): {others}"
+def test_profiles() -> None:
+    """Ollama (and its model pull) only with --profile llm, the second sim with two-sims."""
+    profiled = {n: s["profiles"] for n, s in services().items() if s.get("profiles")}
+    assert profiled == PROFILES
+    pull = services()["ollama-pull"]
+    assert pull["environment"]["OLLAMA_HOST"] == "ollama:11434"
+    assert pull["entrypoint"][:2] == ["ollama", "pull"]
+
+
+def test_llm_config_points_at_the_compose_ollama() -> None:
+    from dagcraft.config import load_config
+
+    cfg = load_config(ROOT / "configs" / "hrl_ollama.yaml")
+    assert cfg.commander.backend == "ollama"
+    assert cfg.commander.host == "http://ollama:11434"
+    assert cfg.commander.fallback in ("previous", "oracle")  # trains on while the model is absent
 
 
 def test_observability_services() -> None:
@@ -303,13 +392,21 @@ def _dockerfile() -> list[tuple[str, str]]:
 
 def test_dockerfile() -> None:
     instrs = _dockerfile()
-    assert instrs[0] == ("FROM", "python:3.11-slim")
+    assert instrs[0] == ("ARG", "BASE_IMAGE=python:3.11-slim")
+    assert instrs[1] == ("FROM", "${BASE_IMAGE}")
     assert not [a for i, a in instrs if i == "ENTRYPOINT"], "compose commands are `python -m ...`"
     users = [a for i, a in instrs if i == "USER"]
     assert users and users[-1] not in ("root", "0"), "the services must not run as root"
-    assert any(i == "ARG" and a.startswith("PIP_EXTRA_INDEX_URL") for i, a in instrs)
-    assert any(i == "RUN" and "pip install" in a and " . " in f"{a} " for i, a in instrs)
-    assert "://" not in (ROOT / "Dockerfile").read_text(encoding="utf-8"), "no index host named"
+    # offline from the wheelhouse when it has the project's wheel, else from the index with
+    # torch's CPU builds (the only host the Dockerfile names)
+    run = next(a for i, a in instrs if i == "RUN" and "pip install" in a)
+    assert "--no-index --find-links /wheelhouse dagcraft" in run
+    assert '--extra-index-url "${TORCH_INDEX}" .' in run
+    assert ("ARG", "TORCH_INDEX=https://download.pytorch.org/whl/cpu") in instrs
+    hosts = set(re.findall(r"://([^/\s]+)", (ROOT / "Dockerfile").read_text(encoding="utf-8")))
+    assert hosts == {"download.pytorch.org"}, hosts
+    assert ("COPY", "wheelhouse /wheelhouse") in instrs
+    assert (ROOT / "wheelhouse" / "README.md").is_file()  # so the COPY works on a fresh clone
     for i, a in instrs:
         if i == "COPY":
             *sources, _ = a.split()
