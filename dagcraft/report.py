@@ -27,8 +27,14 @@ Tables (rows and columns as in the thesis, one column per configuration, seeds a
 * Table 10, steps to 90%: the env step of the first TrainingStats with completion >= 0.9 once at
   least ``min_episodes`` (100) episodes have finished (with fewer, one lucky episode reads as 100%).
 
-Figures (PNG, matplotlib Agg): completion curves, reward curves, weight evolution, max-KL per
-update with the 0.015 line, TD-error variance; mean over seeds with a min-max band.
+Figures (PNG, matplotlib Agg), one per question as the thesis draws them (Figures 19-31;
+``QUESTIONS``: sparse vs HRL vs Mixing, the Mixing Board's commanders, EMA on/off, base vs
+adapter, reflection on/off, the semantic shift): the 2-4 configurations it compares, each in a
+colour and line style of its own, on every subtask's completion and on the metrics that answer it
+(reward, TD-error variance, max-KL with the 0.015 line); mean over seeds with a min-max band,
+the legend right of the panels. A question with fewer than two of its runs in the data is
+skipped, and said so. Beside them, Figure 20: the Mixing Board's weights in force, for the
+configurations whose weights moved.
 """
 
 from __future__ import annotations
@@ -374,11 +380,13 @@ def _band(xs: list[np.ndarray], ys: list[np.ndarray], points: int = 300):
             return grid, np.nanmean(stack, 0), np.nanmin(stack, 0), np.nanmax(stack, 0)
 
 
-def _plot_band(ax, xs, ys, label, color):
+def _plot_band(ax, xs, ys, label, color, linestyle="-", gid=None):
     grid, mean, lo, hi = _band(xs, ys)
-    ax.plot(grid, mean, color=color, lw=1.2, label=label)
+    (line,) = ax.plot(grid, mean, color=color, ls=linestyle, lw=1.3, label=label)
+    line.set_gid(gid)
     if len(xs) > 1:
-        ax.fill_between(grid, lo, hi, color=color, alpha=0.2, lw=0)
+        ax.fill_between(grid, lo, hi, color=color, alpha=0.18, lw=0)
+    return line
 
 
 def _colors(n: int):
@@ -388,131 +396,219 @@ def _colors(n: int):
     return [cmap(i % 10) for i in range(n)]
 
 
+LINESTYLES = ("-", "--", "-.", ":", (0, (5, 1, 1, 1, 1, 1)), (0, (1, 3)), (0, (8, 3)))
+"""One per line of a figure, beside a colour of its own: lines stay apart in grey print too."""
+
+
+def _styles(n: int) -> list[tuple]:
+    """(colour, line style) for n lines, every pair distinct (n <= 7)."""
+    if n > len(LINESTYLES):
+        raise ValueError(f"{n} lines in one figure: at most {len(LINESTYLES)}")
+    return list(zip(_colors(n), LINESTYLES[:n], strict=False))
+
+
 def _steps_axis(ax):
     ax.set_xlabel("env steps")
     ax.ticklabel_format(axis="x", style="sci", scilimits=(6, 6))
     ax.grid(alpha=0.3)
 
 
-def draw_figures(
-    groups: dict[str, list[RunData]], out: Path, subtasks: list[str]
-) -> dict[str, Path]:
-    """The PNG figures; returns name -> path (a figure with nothing to show is skipped)."""
+# ---- one figure per question (thesis Figures 19-31) ---------------------------------------------
+@dataclass(frozen=True)
+class Question:
+    """One comparison the thesis draws, as one figure: the runs it compares (experiment names,
+    i.e. the labels of ``label_of``, 2-4 of them) on every subtask's completion and on the
+    ``metrics`` that answer it."""
+
+    name: str
+    """The PNG's file stem (``q_<name>.png``)."""
+    title: str
+    """The figure's title: the question, in words."""
+    labels: tuple[str, ...]
+    metrics: tuple[str, ...] = ("reward",)
+    """Panels after the completion ones: ``reward``, ``td_var``, ``kl``."""
+    thesis: str = ""
+    """The thesis figures it corresponds to."""
+
+
+QUESTIONS: tuple[Question, ...] = (
+    Question("sparse_hrl_mixing", "Does a commander get the agents past sparse MAPPO's stall?",
+             ("sparse", "hrl_oracle", "mixing_scripted"), ("reward",), "Figures 19, 21"),
+    Question("mixing_commanders", "Mixing Board: scripted weights or an LLM's?",
+             ("mixing_scripted", "mixing_hf_smollm2", "mixing_ollama_qwen", "mixing_openai"),
+             ("reward",), "Figures 19, 21"),
+    Question("ema", "Eager trigger: does smoothing the Mixing Board's weights (EMA) matter?",
+             ("mixing_scripted_eager", "mixing_noema_eager"), ("td_var", "reward"),
+             "Figures 27-29"),
+    Question("adapter", "HRL: does the fine-tuned adapter make SmolLM2 a commander like the oracle?",
+             ("hrl_oracle", "hrl_smollm2_base_refl", "hrl_smollm2_adapter_refl"),
+             ("reward", "td_var", "kl"), "Figures 22-26"),
+    Question("reflection", "HRL + SmolLM2: does reflection change the run?",
+             ("hrl_smollm2_base_refl", "hrl_smollm2_base_norefl", "hrl_smollm2_adapter_refl",
+              "hrl_smollm2_adapter_norefl"), ("reward", "kl"), "Figures 22-25"),
+    Question("qwen7b", "HRL + qwen2.5:7b: base or QLoRA, reflection on or off?",
+             ("hrl_qwen7b_refl", "hrl_qwen7b_norefl", "hrl_qwen7b_qlora_refl",
+              "hrl_qwen7b_qlora_norefl"), ("reward", "td_var", "kl"), "Figures 22-26"),
+    Question("shift_hf", "Semantic shift with SmolLM2: does renaming a target hurt?",
+             ("mixing_shift_furnace", "mixing_shift_furnace_hf", "mixing_shift_zylorg_hf"),
+             ("reward",), "Figures 30, 31"),
+    Question("shift_ollama", "Semantic shift with qwen2.5:7b: does renaming a target hurt?",
+             ("mixing_shift_furnace", "mixing_shift_furnace_ollama", "mixing_shift_zylorg_ollama"),
+             ("reward",), "Figures 30, 31"),
+)  # fmt: skip
+"""The questions ``dagcraft report`` draws, each as its own figure when at least two of its
+runs are in the data (experiment names in ``experiments/*.yaml``)."""
+
+_METRICS = {
+    "reward": ("mean episode return", lambda r: r.mean_return, "linear"),
+    "td_var": ("TD-error variance", lambda r: r.td_var, "log"),
+    "kl": ("max approx-KL per update", lambda r: r.kl_max, "linear"),
+}
+
+
+def question_figure(q: Question, groups: dict[str, list[RunData]], subtasks: list[str]):
+    """The figure of question ``q`` (a matplotlib Figure, not saved), or None when fewer than
+    two of its runs are in ``groups``. One panel per subtask's completion, then one per metric;
+    one line per configuration (mean over seeds, min-max band), the same colour and line style
+    in every panel; the legend right of the panels."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    present = [label for label in q.labels if label in groups]
+    if len(present) < 2:
+        return None
+    for m in q.metrics:
+        if m not in _METRICS:
+            raise ValueError(f"question {q.name}: unknown metric {m!r} (one of {list(_METRICS)})")
+    panels = [("completion", s) for s in subtasks] + [(m, None) for m in q.metrics]
+    rows = math.ceil(len(panels) / 5)
+    cols = math.ceil(len(panels) / rows)
+    fig, axes = plt.subplots(rows, cols, figsize=(2.75 * cols + 2.2, 2.4 * rows + 0.7), sharex=True,
+                             squeeze=False, layout="constrained")  # fmt: skip
+    styles = dict(zip(present, _styles(len(present)), strict=True))
+    handles = {}
+    for k, (kind, subtask) in enumerate(panels):
+        ax = axes[k // cols][k % cols]
+        for label in present:
+            runs = groups[label]
+            color, ls = styles[label]
+            if kind == "completion":
+                have = [r for r in runs if subtask in r.subtasks]
+                if not have:
+                    continue
+                ys = [r.completion[:, r.subtasks.index(subtask)] for r in have]
+            else:
+                have, ys = runs, [_METRICS[kind][1](r) for r in runs]
+            n = len(have)
+            name = f"{label} ({n} seed{'s' if n > 1 else ''})"
+            handles[label] = _plot_band(ax, [r.env_steps for r in have], ys, name, color, ls,
+                                        gid=f"config:{label}")  # fmt: skip
+        if kind == "completion":
+            ax.set_title(f"completion: {subtask}", fontsize=9)
+            ax.set_ylim(-0.03, 1.03)
+        else:
+            title, _, scale = _METRICS[kind]
+            ax.set_title(title, fontsize=9)
+            ax.set_yscale(scale)
+            if kind == "kl":
+                ref = ax.axhline(KL_THRESHOLD, color="0.35", ls=(0, (2, 2)), lw=0.8)
+                ref.set_gid("reference")  # the early-stop threshold, not a configuration
+                ax.annotate(f"target KL {KL_THRESHOLD}", (0.01, KL_THRESHOLD), fontsize=7,
+                            xycoords=("axes fraction", "data"), va="bottom", color="0.35")  # fmt: skip
+        _steps_axis(ax)
+        ax.tick_params(labelsize=7)
+        if k < len(panels) - cols:
+            ax.set_xlabel("")
+    for k in range(len(panels), rows * cols):
+        axes[k // cols][k % cols].axis("off")
+    fig.legend([handles[lb] for lb in present if lb in handles],
+               [handles[lb].get_label() for lb in present if lb in handles],
+               loc="outside right upper", fontsize=8, frameon=False,
+               title="configuration\n(mean, min-max band)", title_fontsize=8)  # fmt: skip
+    refs = f" (thesis {q.thesis})" if q.thesis else ""
+    fig.suptitle(q.title + refs, fontsize=11)
+    return fig
+
+
+def weights_figure(groups: dict[str, list[RunData]]):
+    """Thesis Figure 20: the Mixing Board's weights in force, one panel per configuration whose
+    weights moved (a commander that never intervened draws flat lines: left out); one line per
+    target. None when no configuration's weights moved."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    moved = {}
+    for label, runs in groups.items():
+        runs = [r for r in runs if len(r.weight_update)]
+        if runs and any(float(np.ptp(r.weights, axis=0).max()) > 1e-6 for r in runs):
+            moved[label] = runs
+    if not moved:
+        return None
+    fig, axes = plt.subplots(len(moved), 1, figsize=(9, 2.6 * len(moved) + 0.6), squeeze=False,
+                             layout="constrained")  # fmt: skip
+    for ax, (label, runs) in zip(axes[:, 0], moved.items(), strict=True):
+        targets = runs[0].targets
+        for j, (t, (color, ls)) in enumerate(zip(targets, _styles(len(targets)), strict=True)):
+            _plot_band(ax, [r.weight_steps() for r in runs], [r.weights[:, j] for r in runs], t,
+                       color, ls, gid=f"target:{t}")  # fmt: skip
+        n = len(runs)
+        ax.set_title(f"{label} ({n} seed{'s' if n > 1 else ''}): weights in force", fontsize=9)
+        ax.set_ylabel("weight")
+        _steps_axis(ax)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, frameon=False)
+    fig.suptitle("What weights did the Mixing Board put on each target? (thesis Figure 20)",
+                 fontsize=11)  # fmt: skip
+    return fig
+
+
+def draw_figures(groups: dict[str, list[RunData]], out: Path, subtasks: list[str],
+                 questions: tuple[Question, ...] = QUESTIONS) -> tuple[dict[str, Path], list[str]]:  # fmt: skip
+    """One PNG per question with at least two of its runs in ``groups`` (``q_<name>.png``) and
+    the weights figure; returns (name -> path, the lines saying which questions were skipped
+    and why). Each skipped question is also printed."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     out.mkdir(parents=True, exist_ok=True)
-    colors = dict(zip(groups, _colors(len(groups)), strict=True))
     figs: dict[str, Path] = {}
+    skipped: list[str] = []
 
     def save(fig, name):
         path = out / f"{name}.png"
-        fig.savefig(path, dpi=72)
+        fig.savefig(path, dpi=80)
         plt.close(fig)
         figs[name] = path
 
-    # completion curves (Figures 19, 22, 23)
-    cols = 3
-    rows = math.ceil(len(subtasks) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(11, 2.6 * rows), sharex=True, squeeze=False)
-    for k, s in enumerate(subtasks):
-        ax = axes[k // cols][k % cols]
-        for label, runs in groups.items():
-            have = [r for r in runs if s in r.subtasks]
-            if have:
-                j = [r.subtasks.index(s) for r in have]
-                _plot_band(ax, [r.env_steps for r in have],
-                           [r.completion[:, i] for r, i in zip(have, j, strict=True)], label, colors[label])  # fmt: skip
-        ax.set_title(s, fontsize=9)
-        ax.set_ylim(-0.02, 1.02)
-        _steps_axis(ax)
-        if k < len(subtasks) - cols:
-            ax.set_xlabel("")  # shared x: only the bottom row says what it is
-    for k in range(len(subtasks), rows * cols):
-        axes[k // cols][k % cols].axis("off")
-    axes[0][0].legend(fontsize=7, loc="lower right")
-    fig.suptitle("Subtask completion rate (last finished episodes window)", fontsize=10)
-    fig.tight_layout()
-    save(fig, "completion")
-
-    # reward curves (Figures 21, 24)
-    fig, ax = plt.subplots(figsize=(7, 3.6))
-    for label, runs in groups.items():
-        _plot_band(
-            ax, [r.env_steps for r in runs], [r.mean_return for r in runs], label, colors[label]
-        )
-    ax.set_ylabel("mean episode return (env reward)")
-    _steps_axis(ax)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    save(fig, "reward")
-
-    # weight evolution (Figure 20)
-    mixing = {
-        label: runs for label, runs in groups.items() if any(len(r.weight_update) for r in runs)
-    }
-    if mixing:
-        fig, axes = plt.subplots(len(mixing), 1, figsize=(7, 2.8 * len(mixing)), squeeze=False)
-        for ax, (label, runs) in zip(axes[:, 0], mixing.items(), strict=True):
-            runs = [r for r in runs if len(r.weight_update)]
-            targets = runs[0].targets
-            tcol = _colors(len(targets))
-            for j, t in enumerate(targets):
-                _plot_band(
-                    ax,
-                    [r.weight_steps() for r in runs],
-                    [r.weights[:, j] for r in runs],
-                    t,
-                    tcol[j],
-                )
-            ax.set_title(f"{label}: weights in force (K = {len(targets)})", fontsize=9)
-            ax.set_ylabel("weight")
-            _steps_axis(ax)
-            ax.legend(fontsize=6, ncol=4)
-        fig.tight_layout()
+    for q in questions:
+        fig = question_figure(q, groups, subtasks)
+        if fig is None:
+            have = [label for label in q.labels if label in groups]
+            missing = [label for label in q.labels if label not in groups]
+            line = (f"skipped figure q_{q.name} ({q.title}): needs two of its runs, "
+                    f"have {', '.join(have) or 'none'}; absent: {', '.join(missing)}")  # fmt: skip
+            print(line)
+            skipped.append(line)
+            continue
+        save(fig, f"q_{q.name}")
+    fig = weights_figure(groups)
+    if fig is not None:
         save(fig, "weights")
-
-    # max KL per update (Figure 25)
-    fig, ax = plt.subplots(figsize=(7, 3.6))
-    for label, runs in groups.items():
-        n = max(r.n_updates for r in runs)
-        stack = np.full((len(runs), n), np.nan)
-        for i, r in enumerate(runs):
-            stack[i, : r.n_updates] = r.kl_max
-        x = np.arange(n)
-        ax.plot(x, np.nanmean(stack, 0), color=colors[label], lw=0.8, label=label)
-        if len(runs) > 1:
-            ax.fill_between(
-                x, np.nanmin(stack, 0), np.nanmax(stack, 0), color=colors[label], alpha=0.2, lw=0
-            )
-    ax.axhline(KL_THRESHOLD, color="red", ls="--", lw=1, label=f"target KL {KL_THRESHOLD}")
-    ax.set_xlabel("update")
-    ax.set_ylabel("max approx-KL per update")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    save(fig, "kl")
-
-    # TD-error variance (Figures 26, 27)
-    fig, ax = plt.subplots(figsize=(7, 3.6))
-    for label, runs in groups.items():
-        _plot_band(ax, [r.env_steps for r in runs], [r.td_var for r in runs], label, colors[label])
-    ax.set_ylabel("TD-error variance (mean over agents)")
-    ax.set_yscale("log")
-    _steps_axis(ax)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    save(fig, "td_var")
-    return figs
+    return figs, skipped
 
 
 # ---- the report ------------------------------------------------------------------------------------
 def build_report(paths: list[Path], out: Path, *, title: str = "dagcraft experiments report",
-                 min_episodes: int = MIN_EPISODES, suites: list[Path] | None = None) -> Path:  # fmt: skip
-    """Read the recordings, write ``report.md``, ``report.json`` and the PNGs under ``out``;
-    ``suites``: ``dagcraft bench suite`` results, drawn as the world-suite section."""
+                 min_episodes: int = MIN_EPISODES, suites: list[Path] | None = None,
+                 questions: tuple[Question, ...] = QUESTIONS) -> Path:  # fmt: skip
+    """Read the recordings, write ``report.md``, ``report.json`` and the PNGs under ``out``
+    (one per question of ``questions`` whose runs are there); ``suites``: ``dagcraft bench
+    suite`` results, drawn as the world-suite section."""
     out = Path(out)
     if not paths:  # a report of suite results only
         return build_suite_report(suites or [], out, title=title)
@@ -521,18 +617,11 @@ def build_report(paths: list[Path], out: Path, *, title: str = "dagcraft experim
     subtasks = list(dict.fromkeys(s for r in runs for s in r.subtasks))
     tables = compute_tables(groups, min_episodes)
     md = markdown_tables(tables, subtasks)
-    figs = draw_figures(groups, out, subtasks)
+    figs, skipped = draw_figures(groups, out, subtasks, questions)
     (out / "report.json").write_text(json.dumps(tables, indent=1))
     run_rows = [[r["config"], r["seed"], str(r["updates"]), fmt_steps(r["env_steps"]),
                  f"{r['wall_s']:.0f}", f"{r['recording_s']:.0f}", ", ".join(r["files"])]
                 for r in tables["runs"]]  # fmt: skip
-    captions = {
-        "completion": "Subtask completion rates (thesis Figures 19, 22, 23, 28, 30)",
-        "reward": "Mean episode return, environment reward only (Figures 21, 24)",
-        "weights": "Mixing Board weights in force after each update (Figure 20)",
-        "kl": f"Max approx-KL per update; dashed: the {KL_THRESHOLD} early-stop threshold (Figure 25)",
-        "td_var": "TD-error variance per update (Figures 26, 27)",
-    }
     parts = [
         f"# {title}",
         "",
@@ -566,8 +655,17 @@ def build_report(paths: list[Path], out: Path, *, title: str = "dagcraft experim
         "## Figures",
         "",
     ]
+    by_name = {f"q_{q.name}": q for q in questions}
     for name, path in figs.items():
-        parts += [f"### {captions[name]}", "", f"![{name}]({path.name})", ""]
+        q = by_name.get(name)
+        if q is None:  # the weights figure
+            caption = "Mixing Board weights in force after each update (Figure 20)"
+        else:
+            caption = f"{q.title} ({q.thesis})" if q.thesis else q.title
+        parts += [f"### {caption}", "", f"![{name}]({path.name})", ""]
+    if skipped:
+        parts += ["Not drawn (fewer than two of the compared runs in the data):", ""]
+        parts += [f"- {line.removeprefix('skipped figure ')}" for line in skipped] + [""]
     if suites:
         parts += suite_section(load_suite(suites), out)
     report = out / "report.md"

@@ -515,3 +515,46 @@ def test_process_exits_after_close() -> None:
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.startswith("clean")
     assert time.monotonic() - t0 < 15
+
+
+def test_close_while_another_thread_publishes(router: Router, monkeypatch) -> None:
+    """zenoh-python's ``Publisher.undeclare()`` raises ``RuntimeError('Already borrowed')``
+    while a ``put`` on another thread holds the publisher; ``Bus.close`` must swallow it (the
+    race is reproduced here, not faked: undeclaring without the guard shows it), and the
+    publishing thread gets a BusClosedError, never a RuntimeError."""
+    import dagcraft.bus as busmod
+
+    key = topics.FRAME.key(RUN, worker=0)
+
+    def race(rounds: int) -> tuple[list[BaseException], list[BaseException]]:
+        in_close, in_put = [], []
+        for _ in range(rounds):
+            bus = Bus.connect(router.endpoint)
+            bus.publish(key, pb.Frame())
+
+            def loop(bus: Bus = bus) -> None:
+                while True:
+                    try:
+                        bus.publish(key, pb.Frame())
+                    except BaseException as exc:  # what ended the loop is what the test checks
+                        in_put.append(exc)
+                        return
+
+            t = threading.Thread(target=loop)
+            t.start()
+            time.sleep(0.002)
+            try:
+                bus.close()
+            except RuntimeError as exc:
+                in_close.append(exc)
+                bus.session.close()
+            t.join(5)
+        return in_close, in_put
+
+    in_close, in_put = race(20)
+    assert in_close == [] and len(in_put) == 20
+    assert all(type(e) is BusClosedError for e in in_put), in_put
+    # without the guard of _undeclare the same race fails Bus.close (so the loop above met it)
+    monkeypatch.setattr(busmod, "_undeclare", lambda entity, what: entity.undeclare())
+    in_close, _ = race(20)
+    assert in_close and all("Already borrowed" in str(e) for e in in_close)

@@ -42,7 +42,7 @@ def of_type(msgs, cls):
 
 def test_training_finishes_with_an_llm_commander(llm_run):
     run, msgs = llm_run
-    assert not {k: v for k, v in run.errors.items() if "Already borrowed" not in str(v)}
+    assert run.errors == {}
     stats = of_type(msgs, pb.TrainingStats)
     assert len(stats) >= 3  # every update of the budget ran
     assert of_type(msgs, pb.OptionAssignment)

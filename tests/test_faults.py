@@ -116,7 +116,7 @@ def test_each_service_killed_in_turn_comes_back(tmp_path: Path) -> None:
             assert proc.poll() is None  # the run is still going
     finally:
         reap(proc, run_dir, grace_s=30)
-    assert "Traceback" not in text() or "Already borrowed" in text(), text()[-3000:]
+    assert "Traceback" not in text(), text()[-3000:]
     assert pids["learner"] != hbs.latest["learner"].pid
 
 

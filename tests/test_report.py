@@ -124,17 +124,111 @@ def test_markdown_has_the_tables_rows_and_columns(recorded):
     assert "Staleness resets" in text and "Peak max D_KL" in text
 
 
-def test_figures_exist_and_are_not_blank(recorded):
+EXP_NAMES = {p.stem for p in (Path(__file__).resolve().parents[1] / "experiments").glob("*.yaml")}
+
+
+def config_lines(ax) -> list:
+    """The lines of one configuration each (a reference line, e.g. the KL threshold, aside)."""
+    lines = [ln for ln in ax.get_lines() if (ln.get_gid() or "").startswith("config:")]
+    assert all(ln.get_gid() == "reference" for ln in ax.get_lines() if ln not in lines)
+    return lines
+
+
+def test_the_questions_compare_two_to_four_real_experiments():
+    assert len({q.name for q in report.QUESTIONS}) == len(report.QUESTIONS)
+    for q in report.QUESTIONS:
+        assert 2 <= len(q.labels) <= 4 and len(set(q.labels)) == len(q.labels), q.name
+        assert set(q.labels) <= EXP_NAMES, f"{q.name}: {set(q.labels) - EXP_NAMES}"
+        assert set(q.metrics) <= set(report._METRICS) and q.title.endswith("?"), q.name
+
+
+def test_one_figure_per_question_in_the_data_and_the_others_said_skipped(
+    recorded, tmp_path, capsys
+):
+    out, rep = recorded
+    groups = report.group_runs([report.load_run(d) for d in report.find_runs([out])])
+    subtasks = groups["hrl"][0].subtasks
+    qs = (
+        report.Question("both", "Both here?", ("hrl", "mix"), ("reward", "kl")),
+        report.Question("half", "One here?", ("hrl", "nowhere")),
+        report.Question("none", "None here?", ("nowhere", "elsewhere")),
+    )
+    figs, skipped = report.draw_figures(groups, tmp_path, subtasks, qs)
+    assert [n for n in figs if n.startswith("q_")] == ["q_both"]
+    assert sorted(p.name for p in tmp_path.glob("q_*.png")) == ["q_both.png"]
+    printed = capsys.readouterr().out
+    assert len(skipped) == 2
+    for name, have in (("half", "have hrl;"), ("none", "have none;")):
+        line = next(s for s in skipped if f"q_{name} " in s)
+        assert have in line and "nowhere" in line and line in printed
+
     import matplotlib.image
 
-    _, rep = recorded
-    for name in ("completion", "reward", "weights", "kl", "td_var"):
-        png = rep.parent / f"{name}.png"
-        assert f"]({name}.png)" in rep.read_text()
-        assert 5_000 < png.stat().st_size < 200_000
-        img = matplotlib.image.imread(png)
-        assert img.shape[0] > 100 and img.shape[1] > 100
-        assert img[..., :3].std() > 0.02  # lines drawn, not one flat colour
+    img = matplotlib.image.imread(figs["q_both"])
+    assert img.shape[0] > 200 and img.shape[1] > 400
+    assert img[..., :3].std() > 0.02  # lines drawn, not one flat colour
+    # the report of the fixture: none of the thesis's questions has its runs ("hrl", "mix")
+    text = rep.read_text()
+    assert not list(rep.parent.glob("q_*.png"))
+    assert "Not drawn" in text and all(f"q_{q.name} " in text for q in report.QUESTIONS)
+
+
+@pytest.mark.parametrize("labels", [("a", "b"), ("a", "b", "c", "d")])
+def test_a_question_figure_has_its_lines_styles_and_legend_apart(recorded, labels):
+    out, _ = recorded
+    runs = {"hrl": [report.load_run(d) for d in sorted((out / "hrl").glob("seed-*"))],
+            "mix": [report.load_run(out / "mix" / "seed-0")]}  # fmt: skip
+    pool = [runs["hrl"], runs["mix"], runs["hrl"][:1], runs["mix"]]
+    groups = dict(zip(labels, pool, strict=False))
+    subtasks = runs["hrl"][0].subtasks
+    q = report.Question("t", "Which is faster?", labels, ("reward", "td_var", "kl"))
+    fig = report.question_figure(q, groups, subtasks)
+    fig.canvas.draw()
+    axes = [ax for ax in fig.axes if ax.axison]
+    assert len(axes) == len(subtasks) + 3
+    assert [ax.get_title() for ax in axes[: len(subtasks)]] == [
+        f"completion: {s}" for s in subtasks
+    ]
+    styles: dict[str, tuple] = {}
+    for ax in axes:
+        lines = config_lines(ax)
+        assert len(lines) == len(labels)
+        pairs = [(tuple(ln.get_color()), str(ln.get_linestyle())) for ln in lines]
+        assert len(set(pairs)) == len(pairs)  # distinct colour and line style per line
+        assert len({c for c, _ in pairs}) == len({s for _, s in pairs}) == len(pairs)
+        for ln, pair in zip(lines, pairs, strict=True):  # one style per configuration
+            assert styles.setdefault(ln.get_gid(), pair) == pair
+    assert "hrl (2 seeds)" not in str(fig.legends)  # labels are the question's labels
+    (legend,) = fig.legends
+    assert [t.get_text().split(" (")[0] for t in legend.get_texts()] == list(labels)
+    right = max(ax.get_window_extent().x1 for ax in axes)
+    assert legend.get_window_extent().x0 >= right  # outside the axes, on their right
+    assert fig._suptitle.get_text().startswith("Which is faster?")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+
+
+def test_the_weights_figure_draws_only_weights_that_moved(recorded):
+    import dataclasses
+
+    out, _ = recorded
+    mix = report.load_run(out / "mix" / "seed-0")
+    flat = dataclasses.replace(mix, weights=np.ones_like(mix.weights))
+    assert report.weights_figure({"flat": [flat]}) is None
+    ramp = np.linspace(0.5, 1.5, len(mix.weights))[:, None] * np.ones_like(mix.weights)
+    moved = dataclasses.replace(mix, weights=ramp)
+    fig = report.weights_figure({"flat": [flat], "moved": [moved]})
+    fig.canvas.draw()
+    (ax,) = fig.axes
+    assert ax.get_title().startswith("moved")
+    lines = ax.get_lines()
+    assert len(lines) == len(mix.targets)
+    assert len({(tuple(ln.get_color()), str(ln.get_linestyle())) for ln in lines}) == len(lines)
+    assert ax.get_legend().get_window_extent().x0 >= ax.get_window_extent().x1
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
 
 
 def test_weight_evolution_comes_from_the_weight_vectors(recorded):

@@ -22,7 +22,6 @@ import subprocess
 import sys
 import threading
 import time
-import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -183,27 +182,9 @@ def fake_run(small_config: Path, spec, tmp_path_factory: pytest.TempPathFactory)
     return FakeRun(run, backend, published, run_dir, wall)
 
 
-def _unexpected_errors(run: launch.InProcessRun) -> dict[str, BaseException]:
-    """``run.errors`` without a known race of ``Bus.close`` (a bug of dagcraft/bus.py):
-    zenoh-python's ``Publisher.undeclare()`` now and then raises
-    ``RuntimeError('Already borrowed')``, which ``dagcraft.bus._undeclare`` does not catch, so a
-    service fails *while closing*, after its work is done (seen on the commander's assignment
-    publisher, about 1 run in 20)."""
-
-    def known(exc: BaseException) -> bool:
-        tb = traceback.extract_tb(exc.__traceback__)
-        return (
-            isinstance(exc, RuntimeError)
-            and "Already borrowed" in str(exc)
-            and any(f.name == "_undeclare" for f in tb)
-        )
-
-    return {name: exc for name, exc in run.errors.items() if not known(exc)}
-
-
 def test_in_process_run_with_a_fake_commander(fake_run: FakeRun, spec) -> None:
     run = fake_run.run
-    assert _unexpected_errors(run) == {}
+    assert run.errors == {}  # Bus.close swallows the undeclare race (tests/test_bus.py)
     assert not any(t.is_alive() for t in run.threads.values())
     assert fake_run.wall_s < 60
     seg = _segment(fake_run.run_dir)
@@ -334,7 +315,7 @@ def test_bad_input_is_rejected_counted_and_the_run_goes_on(
     assert not th.is_alive()
     assert "error" not in result, result.get("error")
     run = result["run"]
-    assert _unexpected_errors(run) == {}
+    assert run.errors == {}  # Bus.close swallows the undeclare race (tests/test_bus.py)
 
     rec = Recording.read(_segment(tmp_path), strict=False)
     final = rec.msgs(topics.STATS)[-1]
@@ -399,7 +380,6 @@ def test_a_mistyped_first_sample_does_not_poison_a_key_of_the_recording(
 
 _UP_PID = re.compile(r"dagcraft\.launch: (\S+) is up \(pid (\d+)\)")
 _ROUTER = re.compile(r"embedded Zenoh router on (tcp/127\.0\.0\.1:\d+)")
-_KNOWN_CLOSE_RACE = "RuntimeError: Already borrowed"
 
 
 def _up_cmd(config: Path, run_dir: Path, total: int, workers: int, run_id: str) -> list[str]:
@@ -424,11 +404,8 @@ def test_dagcraft_up_runs_every_service_as_a_process(
         out, _ = proc.communicate()  # what it printed, for the failure message
     finally:
         reap(proc, run_dir)
-    if proc.returncode != 0 and _KNOWN_CLOSE_RACE in out:
-        pytest.xfail("known bug: a service failed in Bus.close (RuntimeError: Already borrowed)")
     assert proc.returncode == 0, out[-3000:]
-    # no service died with a traceback (but for the known close race, harmless to the run)
-    assert out.count("Traceback (most recent call last)") == out.count(_KNOWN_CLOSE_RACE), out
+    assert "Traceback (most recent call last)" not in out, out  # no service died, closing either
     names = ["monitor", "commander", "learner"] + [f"sim-{w}" for w in range(workers)]
     for name in names:  # each service's own log lines, prefixed by the launcher
         assert re.search(rf"^\[{name:>9}\] .*INFO", out, re.M), f"no log of {name}"

@@ -7,7 +7,8 @@
 # a pass instead of ~2.9 s for a TRL step. The replies reason as a DAG checklist that names the
 # option of each ready item (dataset_dag_check: named), which is what made the decisions
 # learnable for a 135M model. Measured 2026-12-14 (docs/benchmarks.md): 50 min (12 min
-# caching); eval loss 0.0039; exact match 120/120 on the held-out states.
+# caching); eval loss 0.0039; exact match 120/120 on the 120 held-out examples (in-distribution:
+# the same 18 reachable inventories as training; docs/finetune.md).
 name: smollm2-cpu
 base_model: smollm2
 trainer: cached
