@@ -765,6 +765,16 @@ class Bus:
     def closed(self) -> bool:
         return self._closed
 
+    def routers(self) -> int:
+        """How many Zenoh routers this session is connected to now (0 during a router outage:
+        Zenoh retries by itself and re-declares the subscriptions when one is back)."""
+        if self._closed:
+            return 0
+        try:
+            return len(self._session.info.routers_zid())
+        except zenoh.ZError:  # closing
+            return 0
+
     # ----------------------------------------------------------------- publishing
 
     def publish(self, key: str, msg: Message) -> int:

@@ -609,6 +609,19 @@ def _health(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def _bench_chaos_args(p: argparse.ArgumentParser) -> None:
+    from dagcraft.chaos import add_arguments
+
+    add_arguments(p)
+    _json_arg(p)
+
+
+def _bench_chaos(args: argparse.Namespace) -> int:
+    from dagcraft.chaos import run_from_args
+
+    return run_from_args(args, json_out=args.json)
+
+
 COMMANDS: tuple[Command, ...] = (
     Command("demo", "a short random-action simulation rendered to a GIF (no training)",
             lambda p: _render_args(p, "runs/demo/episode.gif", full=False),
@@ -655,6 +668,8 @@ COMMANDS: tuple[Command, ...] = (
                 _bench_commander_args, _bench_commander),
         Command("soak", "the service stack for N minutes: memory per process, messages lost",
                 _bench_soak_args, _bench_soak),
+        Command("chaos", "services and the router SIGKILLed on a seeded schedule: what survives",
+                _bench_chaos_args, _bench_chaos),
     )),
 )  # fmt: skip
 

@@ -6,6 +6,10 @@ the cores never import protobuf.
 
 Every ``*_from_msg`` validates what it reads (names, dtypes, shapes, ranges) and raises
 ``ValueError`` with what was wrong, so a service can reject a bad message and keep running.
+
+Every ``str`` that goes into a ``string`` field goes through :func:`dagcraft.text.clean_text`
+(``_t``): text is made valid UTF-8 where it enters (replies, files, Control), and here once
+more, so no message is lost to a ``UnicodeEncodeError`` whatever a caller hands in.
 """
 
 from __future__ import annotations
@@ -32,13 +36,15 @@ from dagcraft.contracts import (
 from dagcraft.layout import state_from_raw
 from dagcraft.proto import pack_array, pb, unpack_array
 from dagcraft.rollout import Rollout
+from dagcraft.text import clean_text as _t
+from dagcraft.text import lossless_bytes
 from dagcraft.world import WorldSpec
 
 _SEQ = count(1)
 
 
 def header(run_id: str, sender: str) -> pb.Header:
-    return pb.Header(run_id=run_id, sender=sender, seq=next(_SEQ), stamp_ns=time.time_ns())
+    return pb.Header(run_id=_t(run_id), sender=_t(sender), seq=next(_SEQ), stamp_ns=time.time_ns())
 
 
 # ---- rollouts ---------------------------------------------------------------------------------
@@ -161,7 +167,7 @@ def rollout_from_msg(msg: pb.RolloutBatch, spec: WorldSpec) -> Rollout:
 def policy_to_msg(update: PolicyUpdate, run_id: str, sender: str) -> pb.PolicyWeights:
     msg = pb.PolicyWeights(
         header=header(run_id, sender), version=update.version, incarnation=update.incarnation,
-        format="torch-state-dict/float32",
+        format="torch-state-dict/float32", waiting_for=list(update.waiting_for),
     )  # fmt: skip
     for name, tensor in update.state_dict.items():
         msg.tensors.append(pack_array(name, tensor.detach().cpu().numpy()))
@@ -183,7 +189,8 @@ def policy_from_msg(msg: pb.PolicyWeights) -> PolicyUpdate:
         if not np.isfinite(a).all():
             raise ValueError(f"policy: {t.name} has non-finite float32 values")
         out[t.name] = torch.from_numpy(a)
-    return PolicyUpdate(int(msg.version), out, int(msg.incarnation))
+    return PolicyUpdate(int(msg.version), out, int(msg.incarnation),
+                        tuple(int(w) for w in msg.waiting_for))  # fmt: skip
 
 
 # ---- commander traffic ------------------------------------------------------------------------
@@ -254,7 +261,7 @@ def assignment_to_msg(
         n_agents=spec.n_agents,
         options=np.asarray(answer.options).reshape(-1).tolist(),
         sources=[int(s) for s in answer.sources],
-        reasoning=answer.reasoning,
+        reasoning=_t(answer.reasoning),
         latency_s=answer.latency_s,
     )
 
@@ -281,7 +288,7 @@ def stats_to_msg(s: dict, spec: WorldSpec, *, run_id: str, sender: str) -> pb.Tr
         update=s["update"],
         env_steps=s["env_steps"],
         policy_version=s["policy_version"],
-        subtasks=names,
+        subtasks=[_t(n) for n in names],
         completion_rates=[s["completion"][n] for n in names],
         goal_success_rate=s["goal_success_rate"],
         td_error_mean=s["td_error_mean"],
@@ -346,8 +353,8 @@ def episodes_to_msgs(batch: Episodes, spec: WorldSpec) -> list[pb.EpisodeSummary
         out.append(pb.EpisodeSummary(
             worker=batch.worker, env_id=int(ep["env_id"][i]) + batch.env_offset,
             episode_return=float(ep["final_return"][i]), length=int(ep["final_length"][i]),
-            subtasks_reached=reached, terminated=won or over, truncated=not (won or over),
-            game_over=over, goal=int(won),
+            subtasks_reached=[_t(n) for n in reached], terminated=won or over,
+            truncated=not (won or over), game_over=over, goal=int(won),
         ))  # fmt: skip
     return out
 
@@ -375,18 +382,19 @@ def frames_to_msgs(f: Frames, spec: WorldSpec) -> list[pb.Frame]:
 # ---- the world, the Mixing Board's weights, the query log, control ------------------------------
 def world_to_msg(spec: WorldSpec) -> pb.WorldSpec:
     return pb.WorldSpec(
-        name=spec.name, source_yaml=spec.source_yaml, sha256=spec.sha256, width=spec.width,
-        height=spec.height, n_agents=spec.n_agents, items=list(spec.items),
-        options=[o.name for o in spec.options], episode_length=spec.episode_length,
+        name=_t(spec.name), source_yaml=_t(spec.source_yaml), sha256=spec.sha256,
+        width=spec.width, height=spec.height, n_agents=spec.n_agents,
+        items=[_t(n) for n in spec.items], options=[_t(o.name) for o in spec.options],
+        episode_length=spec.episode_length,
     )  # fmt: skip
 
 
 def weights_to_msg(w: WeightUpdate, *, run_id: str, sender: str) -> pb.WeightVector:
     return pb.WeightVector(
         header=header(run_id, sender), intervention_id=w.intervention_id, update=w.update,
-        subtasks=list(w.subtasks), raw_logits=list(w.raw_logits),
+        subtasks=[_t(n) for n in w.subtasks], raw_logits=list(w.raw_logits),
         softmax_weights=list(w.softmax_weights), ema_weights=list(w.ema_weights),
-        reasoning=w.reasoning, trigger=w.trigger, rolled_back=w.rolled_back,
+        reasoning=_t(w.reasoning), trigger=_t(w.trigger), rolled_back=w.rolled_back,
         budget_k=round(w.budget_k), shaping_lambda=float(w.shaping_lambda),
     )  # fmt: skip
 
@@ -417,19 +425,43 @@ _KINDS = {
 def query_log_to_msg(
     rec: QueryRecord, *, run_id: str = "", sender: str = ""
 ) -> pb.CommanderQueryLog:
-    """A query record as the CommanderQueryLog message that the recording keeps."""
+    """A query record as the CommanderQueryLog message that the recording keeps: text made
+    valid UTF-8; a raw reply that needed it is also kept losslessly in ``raw_reply_bytes``
+    (the record's own bytes, or, for a record built with a raw reply that was never cleaned,
+    its ``lossless_bytes``)."""
+    raw = _t(rec.raw_reply)
+    raw_bytes = rec.raw_reply_bytes or (
+        b"" if raw == rec.raw_reply else lossless_bytes(rec.raw_reply)
+    )
     return pb.CommanderQueryLog(
         header=header(run_id, sender), request_id=rec.request_id, kind=_KINDS.get(rec.kind, 0),
-        backend=rec.backend, model=rec.model, prompt=rec.prompt, raw_reply=rec.raw_reply,
-        parsed_json=rec.parsed_json, latency_s=rec.latency_s, cache_hit=rec.cache_hit,
-        error=rec.error, attempt=rec.attempt, fallback=rec.fallback, repaired=rec.repaired,
-        reasoning=rec.reasoning, n_envs_served=rec.n_envs_served, n_states=rec.n_states,
+        backend=_t(rec.backend), model=_t(rec.model), prompt=_t(rec.prompt), raw_reply=raw,
+        parsed_json=_t(rec.parsed_json), latency_s=rec.latency_s, cache_hit=rec.cache_hit,
+        error=_t(rec.error), attempt=rec.attempt, fallback=rec.fallback, repaired=rec.repaired,
+        reasoning=_t(rec.reasoning), n_envs_served=rec.n_envs_served, n_states=rec.n_states,
+        raw_reply_bytes=raw_bytes,
+    )  # fmt: skip
+
+
+_KIND_NAMES = {v: k for k, v in _KINDS.items()}
+
+
+def query_log_from_msg(msg: pb.CommanderQueryLog) -> QueryRecord:
+    """The query record of a CommanderQueryLog (``original_reply`` gives the reply exactly as
+    received, from ``raw_reply_bytes`` when it had to be cleaned)."""
+    return QueryRecord(
+        _KIND_NAMES.get(msg.kind, ""), msg.backend, model=msg.model, prompt=msg.prompt,
+        raw_reply=msg.raw_reply, parsed_json=msg.parsed_json, latency_s=float(msg.latency_s),
+        cache_hit=msg.cache_hit, error=msg.error, attempt=int(msg.attempt),
+        fallback=msg.fallback, repaired=msg.repaired, reasoning=msg.reasoning,
+        request_id=int(msg.request_id), n_envs_served=int(msg.n_envs_served),
+        n_states=int(msg.n_states), raw_reply_bytes=bytes(msg.raw_reply_bytes),
     )  # fmt: skip
 
 
 def stop_to_msg(stop: Stop, *, run_id: str, sender: str, token: str = "") -> pb.Control:
     return pb.Control(header=header(run_id, sender), command=pb.Control.COMMAND_STOP,
-                      reason=stop.reason, token=token)  # fmt: skip
+                      reason=_t(stop.reason), token=_t(token))  # fmt: skip
 
 
 # ---- one entry per topic: what the transports call ---------------------------------------------
@@ -481,6 +513,8 @@ def decode(topic: topics.Topic, msg, spec: WorldSpec):
         return stats_from_msg(msg, spec)
     if name == "weights":
         return weights_from_msg(msg, spec)
+    if name == "query_log":
+        return query_log_from_msg(msg)
     raise ValueError(f"no decoder for topic {name!r}")
 
 

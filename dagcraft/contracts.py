@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from dagcraft.text import clean_text, from_lossless_bytes, lossless_bytes
+
 
 class Trigger(enum.IntEnum):
     """Why an agent needs a new option (``dagcraft.v1.Trigger``)."""
@@ -104,7 +106,7 @@ class QueryRecord:
     backend: str
     model: str = ""
     prompt: str = ""
-    raw_reply: str = ""
+    raw_reply: str = ""  # valid UTF-8 (``dagcraft.text.clean_text`` of what the backend sent)
     parsed_json: str = ""
     latency_s: float = 0.0
     cache_hit: bool = False
@@ -116,6 +118,21 @@ class QueryRecord:
     request_id: int = 0
     n_envs_served: int = 0
     n_states: int = 1
+    #: The reply as received when ``raw_reply`` had to be cleaned, else empty
+    #: (``dagcraft.text.lossless_bytes``: UTF-8, lone surrogates in their 3-byte form).
+    raw_reply_bytes: bytes = b""
+
+    def set_reply(self, raw: str) -> str:
+        """Keep the backend's reply ``raw``: as valid UTF-8 text in ``raw_reply`` and, when that
+        changed it, losslessly in ``raw_reply_bytes``. Returns the text (what to parse)."""
+        self.raw_reply = clean_text(raw)
+        self.raw_reply_bytes = b"" if self.raw_reply == raw else lossless_bytes(raw)
+        return self.raw_reply
+
+    @property
+    def original_reply(self) -> str:
+        """The reply exactly as received (``raw_reply`` unless it had to be cleaned)."""
+        return from_lossless_bytes(self.raw_reply_bytes) if self.raw_reply_bytes else self.raw_reply
 
 
 # ---- learner -> sims, commander -> sims ------------------------------------------------------
@@ -126,6 +143,10 @@ class PolicyUpdate:
     version: int
     state_dict: dict[str, Any]  # name -> torch tensor (a copy: the learner keeps training)
     incarnation: int = 0  # random id of the learner's run of the process: a new one restarted
+    # Set on a republish while the learner waits: the workers whose rollout it still lacks.
+    # A sim named here that is itself waiting for a newer policy lost its rollout on the way
+    # (a router outage drops what is published meanwhile): it sends a new one.
+    waiting_for: tuple[int, ...] = ()
 
 
 @dataclass

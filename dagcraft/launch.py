@@ -23,7 +23,14 @@ from dagcraft import topics
 from dagcraft.bus import Bus, Router
 from dagcraft.config import CHECKPOINT
 from dagcraft.proto import pb
-from dagcraft.service import TOKEN_ENV, ServiceConfig, control_token, open_bus, service_argv
+from dagcraft.service import (
+    ROUTER_GONE,
+    TOKEN_ENV,
+    ServiceConfig,
+    control_token,
+    open_bus,
+    service_argv,
+)
 
 log = logging.getLogger("dagcraft.launch")
 
@@ -143,7 +150,16 @@ def up(cfg: ServiceConfig, *, connect: str | None = None, ready_timeout_s: float
                         log.error("%s did not come up (exit code %s)", m.name, procs[m.name].poll())
                         return 1
                     log.info("%s is up (pid %d)", m.name, procs[m.name].pid)
+            lost_at: float | None = None  # when the launcher lost its router
             while not stopping.is_set():
+                if bus.routers() == 0 and cfg.router_grace_s > 0:
+                    lost_at = lost_at or time.monotonic()
+                    if time.monotonic() - lost_at >= cfg.router_grace_s:
+                        log.error("no Zenoh router at %s for %.0f s (--router-grace-s): "
+                                  "stopping the run", cfg.connect, cfg.router_grace_s)  # fmt: skip
+                        return ROUTER_GONE
+                else:
+                    lost_at = None
                 learner = procs["learner"]
                 if learner.poll() == 0:
                     log.info("training finished; stopping the other services")
@@ -155,6 +171,10 @@ def up(cfg: ServiceConfig, *, connect: str | None = None, ready_timeout_s: float
                     if rc == 0 and m.name != "learner" and _wait_exit(learner, 5.0) == 0:
                         log.info("training finished; stopping the other services")
                         return 0  # it stopped on the learner's STOP
+                    if rc == ROUTER_GONE:
+                        log.error("%s gave up on the Zenoh router at %s; stopping the run",
+                                  m.name, cfg.connect)  # fmt: skip
+                        return ROUTER_GONE
                     if restart == "on-failure" and rc != 0:
                         log.warning("%s exited with %s; restarting it", m.name, rc)
                         procs[m.name] = _spawn(_restarted(m, cfg), token)

@@ -28,9 +28,14 @@ from dagcraft.bus import Bus, warn_once
 from dagcraft.codec import header
 from dagcraft.config import TrainConfig, load_config
 from dagcraft.proto import pb
+from dagcraft.text import clean_text
 from dagcraft.world import load_world
 
 log = logging.getLogger("dagcraft.service")
+
+#: Exit code of a service that gave up on its Zenoh router (``router_grace_s`` without one):
+#: not a crash, so ``dagcraft up --restart on-failure`` does not restart it.
+ROUTER_GONE = 3
 
 
 @dataclass
@@ -53,6 +58,9 @@ class ServiceConfig:
     """Learner: continue from the run directory's checkpoint."""
     heartbeat_s: float = 1.0
     """Seconds between heartbeats."""
+    router_grace_s: float = 60.0
+    """Give up (exit 3, saying why) after this many seconds without a Zenoh router; a router
+    that comes back sooner is rejoined by itself. 0: wait for ever."""
     health_dir: str | None = None
     """Also write each heartbeat to <dir>/<service>.json, for ``dagcraft health`` (a container's
     healthcheck); default ``$DAGCRAFT_HEALTH_DIR``, no file when neither is set."""
@@ -137,6 +145,9 @@ def config_from_args(args: argparse.Namespace, **overrides) -> ServiceConfig:
     defaults; ``overrides`` win)."""
     values = {f.name: getattr(args, f.name) for f in dataclasses.fields(ServiceConfig)
               if hasattr(args, f.name)}  # fmt: skip
+    # argv holds a byte that is not UTF-8 as a lone surrogate (surrogateescape): cleaned here,
+    # it cannot reach a key expression or a message's header
+    values = {k: clean_text(v) if isinstance(v, str) else v for k, v in values.items()}
     return ServiceConfig(**{**values, **overrides})
 
 
@@ -185,6 +196,11 @@ class ServiceContext:
             target=self._heartbeat_loop, name=f"{name}-heartbeat", daemon=True
         )
         self.control_handlers: list = []  # callables(msg) for commands other than STOP
+        # router outages: watched when the bus came up through a router (not a router-less mesh)
+        self.exit_code = 0
+        self.outage_handlers: list = []  # callables(start_ns, end_ns) once a router is back
+        self._watch_router = self.bus.routers() > 0
+        self._outage: tuple[int, float] | None = None  # (wall ns, monotonic) it began
         self._control = self.bus.subscribe(topics.CONTROL.key(cfg.run_id), self._on_control)
         self._memprofile = MemoryProfile.from_env(name)
 
@@ -242,8 +258,41 @@ class ServiceContext:
         for handler in self.control_handlers:
             handler(msg)
 
+    def check_router(self) -> None:
+        """Each heartbeat: notice a router outage, its end (handlers get its span), and give up
+        once it lasts ``router_grace_s`` (exit code 3)."""
+        if not self._watch_router or self.bus.closed:
+            return
+        up = self.bus.routers() > 0
+        if not up and self._outage is None:
+            self._outage = (time.time_ns(), time.monotonic())
+            self.count("router_outages")
+            log.warning("%s: lost the Zenoh router (%s); what is published meanwhile is lost; "
+                        "reconnecting%s", self.name, self.cfg.connect,
+                        f", giving up after {self.cfg.router_grace_s:g} s"
+                        if self.cfg.router_grace_s > 0 else "")  # fmt: skip
+        elif up and self._outage is not None:
+            (start_ns, t0), self._outage = self._outage, None
+            log.warning("%s: the Zenoh router is back after %.1f s", self.name,
+                        time.monotonic() - t0)  # fmt: skip
+            for handler in self.outage_handlers:
+                handler(start_ns, time.time_ns())
+        elif not up and 0 < self.cfg.router_grace_s <= time.monotonic() - self._outage[1]:
+            log.error("%s: no Zenoh router at %s for %.0f s (--router-grace-s %g): giving up",
+                      self.name, self.cfg.connect, time.monotonic() - self._outage[1],
+                      self.cfg.router_grace_s)  # fmt: skip
+            self.exit_code = ROUTER_GONE
+            self._watch_router = False
+            self.stop.set()
+
+    @property
+    def outage(self) -> int | None:
+        """Wall time (ns) the current router outage began; None while connected."""
+        return self._outage[0] if self._outage is not None else None
+
     def _heartbeat_loop(self) -> None:
         while True:
+            self.check_router()
             self.heartbeat()
             if self._memprofile is not None:
                 self._memprofile.maybe_sample(self.queue_depth)
@@ -254,7 +303,7 @@ class ServiceContext:
         msg = pb.Heartbeat(
             service=self.name, pid=os.getpid(), uptime_s=time.monotonic() - self.started,
             state=self.state, queue_depth=self.queue_depth, policy_version=self.policy_version,
-            counters=self._all_counters(), detail=self.detail,
+            counters=self._all_counters(), detail=clean_text(self.detail),
         )  # fmt: skip
         try:
             self.publish(topics.HEARTBEAT, msg, service=self.name)
@@ -333,7 +382,7 @@ def run_service(name: str, cfg: ServiceConfig, factory, stop: threading.Event | 
             svc.run()
         finally:
             svc.close()
-    return 0
+    return ctx.exit_code
 
 
 def service_entry(name: str, main, doc: str | None) -> None:
@@ -472,18 +521,20 @@ def control_token(cfg: ServiceConfig | None = None) -> str:
     token per run, see docs/decisions.md), so that only happens to hand-started services.
     """
     if cfg is not None and cfg.token:
-        return cfg.token
-    return os.environ.get(TOKEN_ENV, "")
+        return clean_text(cfg.token)
+    return clean_text(os.environ.get(TOKEN_ENV, ""))  # valid UTF-8: it is compared as bytes
 
 
 def send_control(
     bus: Bus, run_id: str, command: int, *, reason: str = "", target: str = "",
     token: str | None = None, aliases: dict[str, str] | None = None,
 ) -> None:  # fmt: skip
-    """Publish a Control carrying the run's token (``token``, default :func:`control_token`)."""
+    """Publish a Control carrying the run's token (``token``, default :func:`control_token`).
+    Its text (an operator's reason, target, aliases) is made valid UTF-8 first."""
     msg = pb.Control(
-        header=header(run_id, "launcher"), command=command, reason=reason, target=target,
-        token=control_token() if token is None else token, aliases=aliases or {},
+        header=header(run_id, "launcher"), command=command, reason=clean_text(reason),
+        target=clean_text(target), token=clean_text(control_token() if token is None else token),
+        aliases={clean_text(k): clean_text(v) for k, v in (aliases or {}).items()},
     )  # fmt: skip
     bus.publish(topics.CONTROL.key(run_id), msg)
 

@@ -101,12 +101,31 @@ def count(run_dir: Path) -> dict[str, dict[str, int]]:
     return out
 
 
-def memory_summary(samples: dict[str, list[tuple[float, int]]]) -> dict[str, dict[str, Any]]:
+def slope_mib_per_h(points: list[tuple[float, int]]) -> float | None:
+    """Least-squares slope of RSS (KiB samples at seconds) in MiB per hour; None if < 3."""
+    if len(points) < 3:
+        return None
+    ts = [t for t, _ in points]
+    ks = [k / 1024 for _, k in points]
+    mt, mk = sum(ts) / len(ts), sum(ks) / len(ks)
+    var = sum((t - mt) ** 2 for t in ts)
+    if var == 0:
+        return None
+    return round(sum((t - mt) * (k - mk) for t, k in zip(ts, ks, strict=True)) / var * 3600, 2)
+
+
+def memory_summary(samples: dict[str, list[tuple[float, int]]],
+                   warmup_frac: float = 0.25) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """Per service: first/max/last RSS, the max of each half, and the slope after warm-up
+    (the first ``warmup_frac`` of the run left out: caches, allocator arenas, the bf16 kernel
+    cache fill then): flat memory is a slope near 0 MiB/h."""
     out = {}
     for name, v in samples.items():
         if not v:
             continue
         kib = [k for _, k in v]
+        end_t = v[-1][0]
+        after = [(t, k) for t, k in v if t >= warmup_frac * end_t]
         half = len(kib) // 2 or 1
         out[name] = {
             "first_mib": round(kib[0] / 1024, 1),
@@ -115,6 +134,8 @@ def memory_summary(samples: dict[str, list[tuple[float, int]]]) -> dict[str, dic
             "growth_mib": round((kib[-1] - kib[0]) / 1024, 1),
             "max_first_half_mib": round(max(kib[:half]) / 1024, 1),
             "max_second_half_mib": round(max(kib[half:] or kib) / 1024, 1),
+            "slope_after_warmup_mib_per_h": slope_mib_per_h(after),
+            "warmup_s": round(warmup_frac * end_t),
             "samples": len(kib),
         }
     return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 import re
 import types
 import typing
@@ -12,6 +13,10 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+
+from dagcraft.text import clean_text, clean_tree
+
+log = logging.getLogger("dagcraft.yamlpos")
 
 Path_ = tuple[str | int, ...]
 
@@ -57,7 +62,7 @@ def _walk(node: yaml.Node, path: Path_) -> Iterator[tuple[Path_, int]]:
     yield path, node.start_mark.line + 1
     if isinstance(node, yaml.MappingNode):
         for key_node, value_node in node.value:
-            key = key_node.value
+            key = clean_tree(key_node.value)  # as the data has it
             yield (*path, key), key_node.start_mark.line + 1
             for sub_path, line in _walk(value_node, (*path, key)):
                 if sub_path != (*path, key):
@@ -68,9 +73,12 @@ def _walk(node: yaml.Node, path: Path_) -> Iterator[tuple[Path_, int]]:
 
 
 def load_text(text: str, source: str = "<string>") -> Located:
-    """Parse YAML text; a syntax error becomes a ConfigError naming the line."""
+    """Parse YAML text; a syntax error becomes a ConfigError naming the line. Every string of
+    the document (keys too) is made valid UTF-8 (:func:`dagcraft.text.clean_text`): a
+    ``"\\udcff"`` escape gives U+FFFD, never a str that no message can carry."""
+    text = clean_text(text)
     try:
-        data = yaml.safe_load(text)
+        data = clean_tree(yaml.safe_load(text))
         node = yaml.compose(text, Loader=yaml.SafeLoader)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
@@ -104,13 +112,16 @@ def _reject_duplicate_keys(node: yaml.Node, source: str, path: Path_) -> None:
 
 
 def load_file(path: str | Path) -> Located:
+    """Read and parse a YAML file. Bytes that are not UTF-8 are replaced by U+FFFD (logged
+    once per file), so a stray Latin-1 byte in a comment or a display name does not stop a run."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        raw = path.read_bytes()
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not UTF-8 text") from exc
+    text = clean_text(raw)
+    if text.encode("utf-8") != raw:
+        log.warning("%s: not valid UTF-8; bytes that are not were replaced by U+FFFD", path)
     return load_text(text, source=str(path))
 
 

@@ -265,18 +265,20 @@ class TrainingStats(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., update: _Optional[int] = ..., env_steps: _Optional[int] = ..., policy_version: _Optional[int] = ..., subtasks: _Optional[_Iterable[str]] = ..., completion_rates: _Optional[_Iterable[float]] = ..., goal_success_rate: _Optional[float] = ..., td_error_mean: _Optional[_Iterable[float]] = ..., td_error_var: _Optional[_Iterable[float]] = ..., approx_kl_max: _Optional[float] = ..., approx_kl_mean: _Optional[float] = ..., early_stop: _Optional[bool] = ..., kl_early_stops_total: _Optional[int] = ..., policy_loss: _Optional[float] = ..., value_loss: _Optional[float] = ..., entropy: _Optional[float] = ..., explained_variance: _Optional[float] = ..., clipfrac: _Optional[float] = ..., env_steps_per_s: _Optional[float] = ..., update_seconds: _Optional[float] = ..., wall_s: _Optional[float] = ..., episodes: _Optional[int] = ..., mean_episode_return: _Optional[float] = ..., policy_lag: _Optional[float] = ..., mean_env_reward: _Optional[float] = ..., commander_queries: _Optional[int] = ..., staleness_resets: _Optional[int] = ..., rollout_seconds: _Optional[float] = ...) -> None: ...
 
 class PolicyWeights(_message.Message):
-    __slots__ = ("header", "version", "tensors", "format", "incarnation")
+    __slots__ = ("header", "version", "tensors", "format", "incarnation", "waiting_for")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     TENSORS_FIELD_NUMBER: _ClassVar[int]
     FORMAT_FIELD_NUMBER: _ClassVar[int]
     INCARNATION_FIELD_NUMBER: _ClassVar[int]
+    WAITING_FOR_FIELD_NUMBER: _ClassVar[int]
     header: Header
     version: int
     tensors: _containers.RepeatedCompositeFieldContainer[Array]
     format: str
     incarnation: int
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., version: _Optional[int] = ..., tensors: _Optional[_Iterable[_Union[Array, _Mapping]]] = ..., format: _Optional[str] = ..., incarnation: _Optional[int] = ...) -> None: ...
+    waiting_for: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., version: _Optional[int] = ..., tensors: _Optional[_Iterable[_Union[Array, _Mapping]]] = ..., format: _Optional[str] = ..., incarnation: _Optional[int] = ..., waiting_for: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class RolloutBatch(_message.Message):
     __slots__ = ("header", "worker", "policy_version", "num_envs", "num_steps", "env_offset", "arrays", "episodes", "commander_queries", "staleness_resets", "collect_seconds")
@@ -404,7 +406,7 @@ class Heartbeat(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., service: _Optional[str] = ..., pid: _Optional[int] = ..., uptime_s: _Optional[float] = ..., state: _Optional[_Union[Heartbeat.State, str]] = ..., queue_depth: _Optional[int] = ..., policy_version: _Optional[int] = ..., counters: _Optional[_Mapping[str, int]] = ..., detail: _Optional[str] = ...) -> None: ...
 
 class CommanderQueryLog(_message.Message):
-    __slots__ = ("header", "request_id", "kind", "backend", "model", "prompt", "raw_reply", "parsed_json", "latency_s", "cache_hit", "error", "attempt", "n_envs_served", "fallback", "reasoning", "repaired", "n_states")
+    __slots__ = ("header", "request_id", "kind", "backend", "model", "prompt", "raw_reply", "parsed_json", "latency_s", "cache_hit", "error", "attempt", "n_envs_served", "fallback", "reasoning", "repaired", "n_states", "raw_reply_bytes")
     class Kind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         KIND_UNSPECIFIED: _ClassVar[CommanderQueryLog.Kind]
@@ -434,6 +436,7 @@ class CommanderQueryLog(_message.Message):
     REASONING_FIELD_NUMBER: _ClassVar[int]
     REPAIRED_FIELD_NUMBER: _ClassVar[int]
     N_STATES_FIELD_NUMBER: _ClassVar[int]
+    RAW_REPLY_BYTES_FIELD_NUMBER: _ClassVar[int]
     header: Header
     request_id: int
     kind: CommanderQueryLog.Kind
@@ -451,7 +454,8 @@ class CommanderQueryLog(_message.Message):
     reasoning: str
     repaired: bool
     n_states: int
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., request_id: _Optional[int] = ..., kind: _Optional[_Union[CommanderQueryLog.Kind, str]] = ..., backend: _Optional[str] = ..., model: _Optional[str] = ..., prompt: _Optional[str] = ..., raw_reply: _Optional[str] = ..., parsed_json: _Optional[str] = ..., latency_s: _Optional[float] = ..., cache_hit: _Optional[bool] = ..., error: _Optional[str] = ..., attempt: _Optional[int] = ..., n_envs_served: _Optional[int] = ..., fallback: _Optional[bool] = ..., reasoning: _Optional[str] = ..., repaired: _Optional[bool] = ..., n_states: _Optional[int] = ...) -> None: ...
+    raw_reply_bytes: bytes
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., request_id: _Optional[int] = ..., kind: _Optional[_Union[CommanderQueryLog.Kind, str]] = ..., backend: _Optional[str] = ..., model: _Optional[str] = ..., prompt: _Optional[str] = ..., raw_reply: _Optional[str] = ..., parsed_json: _Optional[str] = ..., latency_s: _Optional[float] = ..., cache_hit: _Optional[bool] = ..., error: _Optional[str] = ..., attempt: _Optional[int] = ..., n_envs_served: _Optional[int] = ..., fallback: _Optional[bool] = ..., reasoning: _Optional[str] = ..., repaired: _Optional[bool] = ..., n_states: _Optional[int] = ..., raw_reply_bytes: _Optional[bytes] = ...) -> None: ...
 
 class Control(_message.Message):
     __slots__ = ("header", "command", "token", "aliases", "at_update", "reason", "target")

@@ -11,7 +11,7 @@ import time
 
 import uvicorn
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 
 
 def good(a0="CRAFT_PICKAXE", a1="CRAFT_PICKAXE") -> str:
@@ -60,6 +60,9 @@ class FakeLLMServer:
         what = self.script[i]
         if what == "500":
             return JSONResponse({"error": "model crashed"}, status_code=500)
+        if what == "404":  # Ollama's answer while the model is not pulled yet
+            return JSONResponse({"error": f'model "{body["model"]}" not found, try pulling it '
+                                 "first"}, status_code=404)  # fmt: skip
         if isinstance(what, tuple):  # ("slow", seconds, text)
             import asyncio
 
@@ -68,11 +71,15 @@ class FakeLLMServer:
         if what == "schema":
             what = json.dumps(from_schema(body, ollama=ollama))
         if ollama:
-            return {"model": body["model"], "created_at": "2026-12-13T00:00:00Z",
-                    "message": {"role": "assistant", "content": what}, "done": True}  # fmt: skip
-        return {"id": "x", "object": "chat.completion", "model": body["model"],
-                "choices": [{"index": 0, "message": {"role": "assistant", "content": what},
-                             "finish_reason": "stop"}]}  # fmt: skip
+            out = {"model": body["model"], "created_at": "2026-12-13T00:00:00Z",
+                   "message": {"role": "assistant", "content": what}, "done": True}  # fmt: skip
+        else:
+            out = {"id": "x", "object": "chat.completion", "model": body["model"],
+                   "choices": [{"index": 0, "message": {"role": "assistant", "content": what},
+                                "finish_reason": "stop"}]}  # fmt: skip
+        # json.dumps escapes non-ASCII: a reply holding a lone surrogate goes out as a "\udcff"
+        # escape, as a real server may send it (FastAPI's own encoder would raise on it)
+        return Response(json.dumps(out), media_type="application/json")
 
     def __enter__(self):
         self.thread.start()

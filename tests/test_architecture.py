@@ -1,7 +1,8 @@
 """The floors of ARCHITECTURE.md, enforced on the source: every module's imports (read from its
 syntax tree, so a lazy import inside a function counts too) keep to what its floor may use.
 
-- contracts (``dagcraft/{config,contracts,layout,nets,rollout,world,topics,codec}.py``): no role;
+- contracts (``dagcraft/{config,contracts,layout,nets,rollout,world,topics,codec,text}.py``): no
+  role;
 - no role (``services/<role>/``) imports another role;
 - cores and drivers import no protobuf and no transport; only ``dagcraft/bus.py`` imports zenoh.
 """
@@ -15,7 +16,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 ROLES = ("sim", "learner", "commander", "monitor")
-CONTRACTS = ("config", "contracts", "layout", "nets", "rollout", "world", "topics", "codec")
+CONTRACTS = ("config", "contracts", "layout", "nets", "rollout", "world", "topics", "codec", "text")
 CORES = {
     "sim": ("core", "options", "planner", "shaping", "worker", "driver"),
     "learner": ("mappo", "gae", "progress", "driver"),

@@ -206,8 +206,9 @@ def test_module_names_match_services() -> None:
         assert module == f"dagcraft.services.{name.split('-')[0]}.service"
 
 
-@pytest.mark.parametrize("profiles,env,n", [((), {}, 1),
-                                             (("two-sims",), {"DAGCRAFT_SIM_WORKERS": "2"}, 2)])
+@pytest.mark.parametrize(
+    ("profiles", "env", "n"), [((), {}, 1), (("two-sims",), {"DAGCRAFT_SIM_WORKERS": "2"}, 2)]
+)
 def test_sim_workers_agree(profiles, env, n) -> None:
     names = dagcraft_services(profiles)
     cfgs = {name: parse_service_args(name, module_and_args(name, env)[1]) for name in names}

@@ -1,15 +1,17 @@
 """The compose deployment end to end: docker-compose.yml (+ docker-compose.local.yml, only for
 the images that cannot be pulled here) in containers, trained to 90% of the goal.
 
-Run by ``make test-compose`` (deploy/docker/test-compose.sh builds the images first: the
+Run by ``make test-compose``: deploy/docker/test-compose.sh builds the images first (the
 dagcraft image offline from a wheelhouse, on a debootstrap Debian base, and Debian's
-Prometheus), never by ``make test``: marker ``compose``. It needs root, a Docker engine and
-docker-compose, and fails (does not skip) without them.
+Prometheus), then runs this with DAGCRAFT_COMPOSE_E2E=1; without it the test is skipped (it
+drives the machine's Docker engine), and ``make test`` deselects it (marker ``compose``). It
+needs root, a Docker engine and docker-compose, and fails (does not skip) without them.
 
 What it checks, in a fresh folder (no ./runs: as on a fresh clone) with a fresh DAGCRAFT_TOKEN:
 - the stack comes up in order (the monitor healthy before the others start);
 - the sim container, SIGKILLed mid-run from the host, is restarted by its policy and training
-  goes on (more updates after the kill);
+  goes on (more updates after the kill); the same for the router, and the monitor notes the
+  recording's gap (a ``dagcraft.outage`` metadata record);
 - the default HRL + oracle config reaches 90% goal (learner stats.jsonl on the host);
 - one metric through the containerized Prometheus' HTTP API;
 - a STOP Control with the token ends the run; `docker-compose down` leaves no container;
@@ -40,7 +42,14 @@ from dagcraft.bus import Bus
 from dagcraft.proto import pb
 from dagcraft.service import send_control
 
-pytestmark = pytest.mark.compose
+pytestmark = [
+    pytest.mark.compose,
+    # it builds nothing but drives the machine's Docker engine: only when asked for
+    pytest.mark.skipif(
+        os.environ.get("DAGCRAFT_COMPOSE_E2E") != "1",
+        reason="run by `make test-compose` (DAGCRAFT_COMPOSE_E2E=1)",
+    ),
+]
 
 ROOT = Path(__file__).resolve().parent.parent
 PROJECT = "dagcraft-e2e"
@@ -130,6 +139,16 @@ def test_compose_trains_to_goal_survives_a_sim_kill_and_records(tmp_path: Path) 
              and inspect(sim, "{{.State.Running}}") == "true", 60.0, "the sim restarted")  # fmt: skip
         wait(lambda: len(stats_rows(stats)) >= n_kill + 5, 180.0, "updates after the sim kill")
 
+        # the router too (restart: unless-stopped brings it back): every service reconnects,
+        # training goes on, and the monitor notes the gap in the recording
+        router = container(work, env, "zenohd")
+        os.kill(int(inspect(router, "{{.State.Pid}}")), signal.SIGKILL)
+        n_router = len(stats_rows(stats))
+        wait(lambda: int(inspect(router, "{{.RestartCount}}")) >= 1
+             and inspect(router, "{{.State.Running}}") == "true", 60.0, "the router restarted")  # fmt: skip
+        wait(lambda: len(stats_rows(stats)) >= n_router + 5, 180.0,
+             "updates after the router restart")  # fmt: skip
+
         def reached() -> dict | None:
             rows = stats_rows(stats)
             hit = [r for r in rows if (r.get("goal_success_rate") or 0) >= GOAL_RATE]
@@ -180,6 +199,9 @@ def test_compose_trains_to_goal_survives_a_sim_kill_and_records(tmp_path: Path) 
     summaries = [info(p) for p in segments]
     assert all(s["indexed"] and not s["truncated"] for s in summaries), summaries
     assert not list(run_dir.glob("*recovered*")), "a segment had to be recovered"
+    outages = [o for s in summaries for o in s["outages"]]
+    assert len(outages) >= 1 and all(float(o["seconds"]) < 60 for o in outages), outages
+    print(f"compose: router outage noted in the recording: {outages}")
     keys = {t["key"] for s in summaries for t in s["topics"]}
     expected = {t.name for t in topics.TOPICS if t is not topics.WEIGHTS}
     seen = {t.name for k in keys if (t := topics.topic_of(k)) is not None}

@@ -34,3 +34,12 @@ def test_memory_summary_halves() -> None:
     s = memory_summary({"learner": flat})["learner"]
     assert s["max_first_half_mib"] == s["max_second_half_mib"] == 302
     assert s["first_mib"] == 300 and s["samples"] == 20
+
+
+def test_memory_slope_after_warmup() -> None:
+    """A warm-up climb then a plateau: slope ~0 after warm-up; a leak: its rate, in MiB/h."""
+    warm_then_flat = [(t, 1024 * (100 + min(t, 60))) for t in range(0, 600, 10)]
+    s = memory_summary({"x": warm_then_flat})["x"]
+    assert s["warmup_s"] == 148 and s["slope_after_warmup_mib_per_h"] == 0.0
+    leak = [(t, 1024 * (200 + t / 60)) for t in range(0, 600, 10)]  # 1 MiB a minute
+    assert memory_summary({"x": leak})["x"]["slope_after_warmup_mib_per_h"] == 60.0

@@ -102,6 +102,20 @@ def test_ollama_500_counts_toward_the_breaker(fresh):
     assert "HTTP 500" in backend.drain_records()[0].error
 
 
+def test_ollama_model_not_pulled_yet_falls_back(fresh):
+    """The compose `--profile llm` case before `ollama-pull` has finished: each query fails fast
+    (HTTP 404 naming the model), the fallback answers, and the record says why."""
+    fresh.script = ["404"]
+    backend = ollama_backend(fresh.port)
+    t0 = time.monotonic()
+    (dec,) = backend.decide([state()])
+    assert time.monotonic() - t0 < 2.0  # no timeout waited out
+    assert dec.source == Source.FALLBACK
+    assert all(SPEC.option_feasible(o, WOOD_STONE) for o in dec.options)
+    error = backend.drain_records()[-1].error
+    assert "404" in error and "not found" in error, error
+
+
 def test_ollama_connection_refused_falls_back():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -136,5 +150,5 @@ def test_openai_compatible_endpoint_sends_the_key_but_never_records_it(fresh, mo
     body = fresh.requests[-1]
     assert body["model"] == "gemini-2.0-flash"
     assert body["response_format"]["json_schema"]["schema"]["required"][-1] == "agent_1_option"
-    recorded = json.dumps([r.__dict__ for r in backend.drain_records()])
+    recorded = json.dumps([r.__dict__ for r in backend.drain_records()], default=repr)
     assert SECRET not in recorded

@@ -197,6 +197,7 @@ def sample_messages() -> dict[str, Message]:
             ],
             format="torch state_dict; model=MAPPO-v1",
             incarnation=(1 << 62) + 12345,
+            waiting_for=[0, 3],
         ),
         "dagcraft.v1.RolloutBatch": pb.RolloutBatch(
             header=header(),
@@ -265,6 +266,7 @@ def sample_messages() -> dict[str, Message]:
             reasoning="pickaxe needs wood and stone",
             repaired=True,
             n_states=3,
+            raw_reply_bytes=b'{"assign": [0, 1], "why": "\xed\xb3\xbf"}',  # a lone U+DCFF
         ),
         "dagcraft.v1.Control": pb.Control(
             header=header(),

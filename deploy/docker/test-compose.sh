@@ -30,5 +30,6 @@ t0=$(date +%s)
 make --no-print-directory base-image prometheus-image
 make --no-print-directory image BASE_IMAGE=dagcraft-base:bookworm
 echo "test-compose: images ready in $(( $(date +%s) - t0 )) s"
-.venv/bin/python -m pytest -p no:cacheprovider -m compose -s tests/test_compose_e2e.py
+DAGCRAFT_COMPOSE_E2E=1 .venv/bin/python -m pytest -p no:cacheprovider -m compose -s \
+  tests/test_compose_e2e.py
 echo "test-compose: done in $(( $(date +%s) - t0 )) s"

@@ -17,6 +17,9 @@ The pieces, each replaceable:
 Every backend call, cache hit and fallback is kept as a :class:`QueryRecord` that the commander
 service publishes as a ``CommanderQueryLog`` message (and so lands in the MCAP recording).
 API keys are read from the environment at call time and never stored in a record or message.
+A reply is made valid UTF-8 where it comes in (``QueryRecord.set_reply``: a lone surrogate, what
+a server's ``"\\udcff"`` escape decodes to, becomes U+FFFD), so what is parsed, cached, sent back
+in a repair turn and recorded is text; the original is kept losslessly as the record's bytes.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from dagcraft.services.commander import prompts
 from dagcraft.services.commander.core import Backend
 from dagcraft.services.commander.oracle import oracle_plan
 from dagcraft.services.commander.replies import ParsedReply, ReplyError, parse_assignment
+from dagcraft.text import clean_text, clean_tree
 from dagcraft.world import WorldSpec
 
 log = logging.getLogger("dagcraft.commander.llm")
@@ -187,7 +191,8 @@ class PromptCache:
 
     def load(self, path: str | Path) -> None:
         try:
-            items = json.loads(Path(path).read_text())
+            # a file is text from outside: bad bytes and "\udcff" escapes made valid UTF-8
+            items = clean_tree(json.loads(clean_text(Path(path).read_bytes())))
             for k, v in items:
                 if (
                     isinstance(k, str)
@@ -383,7 +388,7 @@ class LLMBackend(Backend):
                 out.records.append(rec)
                 return out
             rec.latency_s = time.perf_counter() - t0
-            rec.raw_reply = raw
+            raw = rec.set_reply(raw)  # valid UTF-8 from here on; the original kept as bytes
             self.breaker.success()
             try:
                 parsed = parse_assignment(raw, self.spec, ps.bits)
@@ -469,7 +474,8 @@ class LLMBackend(Backend):
                 self.breaker.failure()
                 self._record(rec)
                 raise BackendError(rec.error) from None
-            rec.latency_s, rec.raw_reply = time.perf_counter() - t0, raw
+            rec.latency_s = time.perf_counter() - t0
+            raw = rec.set_reply(raw)  # valid UTF-8 from here on; the original kept as bytes
             self.breaker.success()
             self._record(rec)
             self.cache.put(key, {"text": raw})
@@ -498,7 +504,7 @@ def log_once(msg: str) -> None:
 
 def _describe(exc: BaseException) -> str:
     text = f"{type(exc).__name__}: {exc}"
-    return redact(text)[:300]
+    return clean_text(redact(text)[:300])
 
 
 _SECRET = re.compile(r"(Bearer\s+)[A-Za-z0-9._\-]+|(sk-)[A-Za-z0-9._\-]+")

@@ -38,9 +38,16 @@ def _keep_constant(name: str) -> str:
 
 
 _DECODER = json.JSONDecoder(parse_constant=_keep_constant)
+MAX_REPLY_CHARS = 32_768
+"""Only this many characters of a reply are examined (a reply at the default 256-token limit
+is ~1k characters; one that runs on past 32k is unusable whatever it holds)."""
 MAX_CANDIDATES = 256
-"""At most this many ``{`` positions are tried per reply, so the work on pathological text (an
-18k-character ``{"a":{"a":...`` reply) is bounded whatever the generation limit."""
+"""At most this many ``{`` positions are tried per reply."""
+MAX_SCAN_CHARS = 262_144
+"""At most about this many characters are read by all tries of one reply together (each try
+counts what it read: up to its object's end or its error). With :data:`MAX_REPLY_CHARS` this
+bounds the work per reply whatever the generation limit: text such as ``{"a":[{"a":[...1,1,1``
+(every try reads to the end) would otherwise cost tries x length."""
 
 
 def json_objects(text: str):
@@ -48,18 +55,25 @@ def json_objects(text: str):
     first, then those of the whole text. Models wrap JSON in prose and code fences; the thesis's
     replies did too. The one JSON extractor of the commander (assignments and Mixing Board
     weights): each try is one ``raw_decode`` from a ``{`` (a parse never rescans what it
-    accepted), at most :data:`MAX_CANDIDATES` tries per call."""
+    accepted); the first :data:`MAX_REPLY_CHARS` characters are examined, with at most
+    :data:`MAX_CANDIDATES` tries reading at most about :data:`MAX_SCAN_CHARS` in all."""
     if not isinstance(text, str):
         return
-    budget = MAX_CANDIDATES
+    text = text[:MAX_REPLY_CHARS]
+    tries, scanned = MAX_CANDIDATES, 0
     for chunk in [m.group(1) for m in _FENCE.finditer(text)] + [text]:
         i = chunk.find("{")
-        while i != -1 and budget > 0:
-            budget -= 1
+        while i != -1 and tries > 0 and scanned < MAX_SCAN_CHARS:
+            tries -= 1
             try:
                 obj, end = _DECODER.raw_decode(chunk, i)
-            except (ValueError, RecursionError):
+                scanned += end - i
+            except json.JSONDecodeError as exc:
                 obj, end = None, i + 1
+                scanned += max(exc.pos - i, 1)
+            except (ValueError, RecursionError):  # too deep: count it as read to the end
+                obj, end = None, i + 1
+                scanned += len(chunk) - i
             if isinstance(obj, dict):
                 yield obj
             else:

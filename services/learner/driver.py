@@ -86,10 +86,10 @@ class LearnerDriver:
         self._last = time.perf_counter()
         return state
 
-    def publish_policy(self) -> None:
+    def publish_policy(self, waiting_for: tuple[int, ...] = ()) -> None:
         sd = {k: v.detach().clone() for k, v in self.learner.actor.state_dict().items()}
-        self.out.publish(topics.POLICY, PolicyUpdate(self.learner.version, sd, self.incarnation),
-                         sender=self.name)  # fmt: skip
+        upd = PolicyUpdate(self.learner.version, sd, self.incarnation, waiting_for)
+        self.out.publish(topics.POLICY, upd, sender=self.name)
 
     @property
     def done(self) -> bool:
@@ -137,7 +137,9 @@ class LearnerDriver:
                 if not block or (stop is not None and stop.is_set()):
                     return None
                 if time.monotonic() - last > self.republish_s:
-                    self.publish_policy()  # for sims that joined late or restarted
+                    # for sims that joined late or restarted, and those whose rollout was lost
+                    missing = tuple(w for w, q in self.inbox.items() if not q)
+                    self.publish_policy(waiting_for=missing)
                     last = time.monotonic()
                 self.cond.wait(0.1)
 

@@ -60,6 +60,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from dagcraft.proto import MESSAGE_TYPES, file_descriptor_set
+from dagcraft.text import clean_text
 
 try:  # the exception zstandard raises on a corrupt frame
     from zstandard import ZstdError
@@ -78,6 +79,8 @@ __all__ = [
 ]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: Name of the Metadata records the monitor writes per router outage (a gap in the recording).
+OUTAGE_METADATA = "dagcraft.outage"
 #: Name of the Metadata record holding the recorder's ``metadata`` argument.
 METADATA_NAME = "dagcraft"
 LIBRARY = "dagcraft-recorder (mcap-python)"
@@ -179,8 +182,8 @@ class McapRecorder:
             )
             self._writer.start(profile="", library=LIBRARY)
             if metadata:
-                self._writer.add_metadata(
-                    METADATA_NAME, {str(k): str(v) for k, v in metadata.items()}
+                self._writer.add_metadata(  # MCAP strings are UTF-8: made valid (dagcraft.text)
+                    METADATA_NAME, {clean_text(k): clean_text(v) for k, v in metadata.items()}
                 )
             self._file.flush()
         except BaseException:
@@ -236,6 +239,14 @@ class McapRecorder:
                 self.error = exc
                 raise
 
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A Metadata record (e.g. ``dagcraft.outage``: a gap in the recording and why)."""
+        with self._lock:
+            if self._closed or self.error is not None:
+                return
+            self._writer.add_metadata(clean_text(name),
+                                      {clean_text(k): clean_text(v) for k, v in data.items()})  # fmt: skip
+
     def _write_locked(self, key: str, message_type: str, data: bytes, log_time_ns: int | None,
                       publish_time_ns: int | None) -> None:  # fmt: skip
         """The body of :meth:`write` (the caller holds the lock)."""
@@ -248,7 +259,9 @@ class McapRecorder:
                 )
                 self._schema_ids[message_type] = schema_id
             channel_id = self._writer.register_channel(
-                topic=key, message_encoding=MessageEncoding.Protobuf, schema_id=schema_id
+                topic=clean_text(key),
+                message_encoding=MessageEncoding.Protobuf,
+                schema_id=schema_id,
             )
             self._channel_ids[key] = channel_id
             self._channel_types[key] = message_type
@@ -457,6 +470,10 @@ class SegmentedRecorder:
     def flush(self) -> None:
         self.recorder.flush()
 
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """:meth:`McapRecorder.add_metadata` on the current segment."""
+        self.recorder.add_metadata(name, data)
+
     def new_segment(self) -> Path:
         """Close the current segment and open the next free one; returns its path."""
         with self._lock:
@@ -656,12 +673,14 @@ def info(path: str | os.PathLike[str]) -> dict[str, Any]:
     for unindexed files), ``file_size``, ``compression`` (of the chunks: ``"zstd"``, ``"none"``,
     comma-joined if mixed), ``chunks``, ``schemas``, ``messages``, ``start_ns`` / ``end_ns``
     (log times; ``None`` without messages), ``duration_s``, ``metadata`` (merged Metadata
-    records) and ``topics``: ``[{"key", "message_type", "count"}]`` sorted by key. A file
+    records), ``outages`` (the ``dagcraft.outage`` records: recording gaps while no Zenoh
+    router was up, ``start_ns``/``end_ns``/``seconds``) and ``topics``: ``[{"key", "message_type", "count"}]`` sorted by key. A file
     without summary is stream-scanned up to its first truncated record.
     """
     file_size = os.path.getsize(path)
     topics: dict[str, dict[str, Any]] = {}
     metadata: dict[str, str] = {}
+    outages: list[dict[str, str]] = []
     with open(path, "rb") as f:
         summary = _indexed_summary(f)
         if summary is not None:
@@ -676,7 +695,10 @@ def info(path: str | os.PathLike[str]) -> dict[str, Any]:
                 }
             f.seek(0)
             for record in SeekingReader(f).iter_metadata():
-                metadata.update(record.metadata)
+                if record.name == OUTAGE_METADATA:
+                    outages.append(dict(record.metadata))
+                else:
+                    metadata.update(record.metadata)
             n = stats.message_count
             start, end = (stats.message_start_time, stats.message_end_time) if n else (None, None)
             compressions = {c.compression or "none" for c in summary.chunk_indexes}
@@ -705,7 +727,10 @@ def info(path: str | os.PathLike[str]) -> dict[str, Any]:
                         },
                     )
                 elif isinstance(record, Metadata):
-                    metadata.update(record.metadata)
+                    if record.name == OUTAGE_METADATA:
+                        outages.append(dict(record.metadata))
+                    else:
+                        metadata.update(record.metadata)
                 elif record.channel_id in channels:
                     topics[channels[record.channel_id]]["count"] += 1
                     n += 1
@@ -730,6 +755,7 @@ def info(path: str | os.PathLike[str]) -> dict[str, Any]:
         "end_ns": end,
         "duration_s": (end - start) / 1e9 if start is not None and end is not None else 0.0,
         "metadata": metadata,
+        "outages": outages,
         "topics": [topics[k] for k in sorted(topics)],
     }
     if error:

@@ -24,7 +24,7 @@ from dagcraft import topics
 from dagcraft.bus import warn_once
 from dagcraft.proto import MESSAGE_TYPES, pb
 from dagcraft.service import Service, ServiceConfig, ServiceContext, run_service, service_entry
-from dagcraft.services.monitor.recorder import SegmentedRecorder
+from dagcraft.services.monitor.recorder import OUTAGE_METADATA, SegmentedRecorder
 
 log = logging.getLogger("dagcraft.monitor")
 
@@ -47,7 +47,26 @@ class MonitorService(Service):
         self._retry_at = 0.0
         self.dashboard = self._start_dashboard()
         self._sub = ctx.bus.subscribe_raw(topics.everything(cfg.run_id), self._on_sample)
+        self.outages = 0
+        ctx.outage_handlers.append(self.note_outage)
         log.info("recording %s to %s", topics.everything(cfg.run_id), self.recorder.path)
+
+    def note_outage(self, start_ns: int, end_ns: int | None) -> None:
+        """A router outage is a gap in the recording (nothing reaches the monitor meanwhile):
+        written into it as a ``dagcraft.outage`` Metadata record (``end_ns`` empty: the
+        recording ended during the outage), so a reader knows the gap is not a quiet run."""
+        self.outages += 1
+        self.ctx.count("recording_gaps")
+        data = {"start_ns": str(start_ns), "end_ns": "" if end_ns is None else str(end_ns),
+                "seconds": "" if end_ns is None else f"{(end_ns - start_ns) / 1e9:.3f}",
+                "router": self.cfg.connect,
+                "reason": "no Zenoh router: messages published meanwhile were not recorded"}  # fmt: skip
+        try:
+            self.recorder.add_metadata(OUTAGE_METADATA, data)
+        except OSError as exc:
+            log.error("could not note the outage in the recording: %s", exc)
+        log.warning("recording gap of %s s noted in %s", data["seconds"] or "?",
+                    self.recorder.path)  # fmt: skip
 
     def _start_dashboard(self):
         """The dashboard server, or None when it is off or its port is taken (the recording
@@ -179,6 +198,8 @@ class MonitorService(Service):
         while time.monotonic() < deadline and time.monotonic() - self._last_sample < quiet_s:
             time.sleep(0.05)
         self._sub.close()
+        if self.ctx.outage is not None:  # stopped during an outage: the gap runs to the end
+            self.note_outage(self.ctx.outage, None)
         if self.dashboard is not None:
             self.dashboard.close()
         self.recorder.close()

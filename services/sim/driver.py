@@ -74,6 +74,7 @@ class SimDriver:
         self.base = None  # policy version at the first rollout (of this learner incarnation)
         self.sent = 0  # rollouts sent since
         self.resynced = 0
+        self.lost = 0  # rollouts the learner never got (resent after its republish said so)
 
     # ---- inbound ---------------------------------------------------------------------------------
     def on_policy(self, upd: PolicyUpdate) -> None:
@@ -87,6 +88,17 @@ class SimDriver:
                 # and the rollouts sent to the dead one are lost, so the lag count restarts
                 self.base, self.sent = None, 0
                 self.resynced += 1
+            elif (
+                self.worker.worker in upd.waiting_for
+                and self.base is not None
+                and upd.version >= self._newest_version()
+                and not self._within_lag()
+            ):
+                # the learner still waits for our rollout while we wait for its next policy:
+                # the rollout was lost on the way (a router outage); send a new one
+                self.base, self.sent = None, 0
+                self.lost += 1
+                self.count("rollouts_lost")
             if restarted or self._policy is None or upd.version > self._newest_version():
                 self._policy = upd
             self._incarnation = upd.incarnation
@@ -125,6 +137,12 @@ class SimDriver:
             self.changed.notify_all()
 
     # ---- the loop --------------------------------------------------------------------------------
+    def _within_lag(self) -> bool:
+        """The next rollout stays within the policy lag (call with the lock held)."""
+        version = self._newest_version()
+        base = version if self.base is None else self.base
+        return version >= base + self.sent - self.max_policy_lag
+
     def ready(self) -> bool:
         """A policy is in hand and the next rollout stays within the policy lag (and, with
         ``sync_answers``, a Mixing run has the weights made for the coming update)."""
@@ -132,8 +150,7 @@ class SimDriver:
             if not self.have_policy:
                 return False
             version = self._newest_version()
-            base = version if self.base is None else self.base
-            if version < base + self.sent - self.max_policy_lag:
+            if not self._within_lag():
                 return False
             if self.sync_answers and self.worker.mixing and version >= 1:
                 # deterministic: the rollout acting with policy v waits for the weights the

@@ -1,0 +1,40 @@
+"""`dagcraft bench chaos`, a short schedule (slow, ~1.5 min on 2 cores): every kind of victim
+(the sim, the commander, the router, the commander and the learner at once, the monitor)
+SIGKILLed during one `dagcraft up --restart on-failure` run on an external router, on
+127.0.0.1 only. The run must finish its budget, the learner resume from its checkpoint, the
+router outages be noted in the recording, and the messages lost stay a small fraction."""
+
+from __future__ import annotations
+
+import pytest
+
+from dagcraft.chaos import chaos, schedule
+
+pytestmark = pytest.mark.slow
+
+SEED, MINUTES, EVERY_S = 11, 0.75, 10.0
+
+
+def test_the_schedule_is_seeded_and_covers_every_victim() -> None:
+    victims = ["monitor", "commander", "learner", "sim-0", "router"]
+    plan = schedule(SEED, MINUTES, EVERY_S, victims)
+    assert plan == schedule(SEED, MINUTES, EVERY_S, victims)
+    assert plan != schedule(SEED + 1, MINUTES, EVERY_S, victims)
+    assert {v for _, names in plan for v in names} == set(victims)
+    assert any(len(names) == 2 for _, names in plan)  # several at once too
+
+
+def test_a_short_chaos_run_finishes(tmp_path) -> None:
+    r = chaos(MINUTES, SEED, every_s=EVERY_S, total_steps=1_500_000, run_dir=tmp_path / "run",
+              log_file=str(tmp_path / "stack.log"))  # fmt: skip
+    log = (tmp_path / "stack.log").read_text()
+    assert r["finished"], (r, log[-3000:])
+    killed = [v for k in r["kills"] for v in k["killed"]]
+    assert {"sim-0", "commander", "router", "learner", "monitor"} <= set(killed), r["kills"]
+    assert r["resumes"] >= 1  # the learner came back from its checkpoint
+    assert r["env_steps"] >= 1_500_000
+    assert r["recording_gaps_noted"] >= 1  # the router outages
+    assert r["segments"] >= 2 and r["segments_recovered"] >= 1  # the monitor's kill
+    assert r["tracebacks"] == 0, log[-3000:]
+    assert r["published_total"] > 1000
+    assert r["lost_total"] <= 0.1 * r["published_total"], r["messages"]
