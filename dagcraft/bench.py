@@ -94,21 +94,123 @@ def _bench_pettingzoo(spec: WorldSpec, obs_mode: str, seed: int, seconds: float)
     return {"pettingzoo_env_steps_per_s": round(steps / wall)}
 
 
+def cpu_flags() -> dict[str, bool]:
+    """The CPU features the learner's speed depends on (from /proc/cpuinfo; False elsewhere)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            text = f.read()
+    except OSError:
+        text = ""
+    flags = set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            flags = set(line.split(":", 1)[1].split())
+            break
+    return {"avx2": "avx2" in flags, "avx512f": "avx512f" in flags,
+            "avx512_bf16": "avx512_bf16" in flags, "amx_bf16": "amx_bf16" in flags}  # fmt: skip
+
+
+def _linears(module) -> list[tuple[int, int]]:
+    import torch.nn as nn
+
+    return [(m.in_features, m.out_features) for m in module.modules() if isinstance(m, nn.Linear)]
+
+
+def gemm_peak(learner, rows_actor: int, rows_critic: int, seconds: float = 2.0) -> float:
+    """FLOP/s of the update's own matmuls alone (forward x @ W.T, backward g @ W and g.T @ x
+    of every layer of the actor, at ``rows_actor`` rows, and the critic, at ``rows_critic``),
+    in the update's dtype (bf16 under autocast), this process's torch threads."""
+    import torch
+
+    dtype = torch.bfloat16 if getattr(learner, "bf16", False) else torch.float32
+    shapes = [(rows_actor, i, o) for i, o in _linears(learner.actor)]
+    shapes += [(rows_critic, i, o) for i, o in _linears(learner.critic)]
+    ops = []
+    for m, i, o in shapes:
+        x, w, g = (torch.randn(m, i, dtype=dtype), torch.randn(o, i, dtype=dtype),
+                   torch.randn(m, o, dtype=dtype))  # fmt: skip
+        ops += [(lambda x=x, w=w: x @ w.T), (lambda g=g, w=w: g @ w), (lambda g=g, x=x: g.T @ x)]
+    flops_per_round = sum(3 * 2 * m * i * o for m, i, o in shapes)
+    for op in ops:  # warm-up: kernels built, caches filled
+        op()
+    rounds, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        for op in ops:
+            op()
+        rounds += 1
+    return rounds * flops_per_round / (time.perf_counter() - t0)
+
+
+def update_profile(trainer, rollouts: list, gemm_seconds: float = 2.0) -> dict[str, Any]:
+    """From the same run: the learner alone on the run's own last rollouts (a copy of it, so
+    the run is untouched), the FLOPs those updates do (counted by torch's FlopCounterMode:
+    forward and backward matmuls of the epochs actually run), the sim alone collecting, and
+    the matmul peak of the update's shapes."""
+    import copy
+
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    steps = sum(int(ro.real_steps()) for ro in rollouts)
+    counted = copy.deepcopy(trainer.learner)
+    with FlopCounterMode(display=False) as fc:
+        for ro in rollouts:
+            counted.update(ro)
+    flops = fc.get_total_flops()
+    timed = copy.deepcopy(trainer.learner)
+    timed.update(rollouts[0])  # warm-up (kernel caches of these shapes)
+    t0 = time.perf_counter()
+    for ro in rollouts:
+        timed.update(ro)
+    update_s = time.perf_counter() - t0
+    sim = trainer.sim
+    n = sim.num_envs
+    t0 = time.perf_counter()
+    collected = 0
+    for _ in range(len(rollouts)):
+        collected += int(sim.worker.collect().real_steps())
+    rollout_s = time.perf_counter() - t0
+    cfg = trainer.cfg
+    mb = max(1, steps // len(rollouts) // cfg.ppo.num_minibatches)
+    peak = gemm_peak(trainer.learner, mb * trainer.spec.n_agents, mb, gemm_seconds)
+    return {
+        "update_only_env_steps_per_s": round(steps / update_s),
+        "rollout_only_env_steps_per_s": round(collected / rollout_s),
+        "update_flops_per_step": round(flops / steps),
+        "update_flops_per_s": round(flops / update_s),
+        "gemm_peak_flops_per_s": round(peak),
+        "update_flops_fraction_of_peak": round(flops / update_s / peak, 3),
+        "profiled_rollouts": len(rollouts),
+        "profiled_envs": n,
+        "torch_threads": torch.get_num_threads(),
+        "bf16": bool(getattr(trainer.learner, "bf16", False)),
+    }
+
+
 def bench_train(
-    cfg, *, max_steps: int, eval_episodes: int = 1000, goal_rate: float = 0.9
-) -> dict[str, Any]:
+    cfg, *, max_steps: int, eval_episodes: int = 1000, goal_rate: float = 0.9,
+    overlap: bool = True, profile: bool = True,
+) -> dict[str, Any]:  # fmt: skip
     """Train in process until ``goal_rate`` of the last ``stats_window`` (1,000) finished
     episodes got the goal, or ``max_steps``; then freeze the policy and run ``eval_episodes``
-    fresh episodes (one per env) to confirm it."""
+    fresh episodes (one per env) to confirm it. ``overlap``: the next rollout is collected
+    during each update (as ``dagcraft train`` does by default). ``profile``: also the learner
+    alone and the sim alone on the run's last rollouts, their FLOPs and the matmul peak
+    (:func:`update_profile`), all from this one run."""
+    import collections
+    import copy
     import dataclasses
 
     from dagcraft.train import evaluate, train
+    from dagcraft.transport import Tap
 
     cfg = dataclasses.replace(
         cfg, total_steps=max_steps, stop_at_goal_rate=goal_rate, checkpoint_every=0
     )
+    last: collections.deque = collections.deque(maxlen=4)
+    tap = Tap(lambda topic, ro, parts: last.append(copy.deepcopy(ro)), "rollout")
     start = time.perf_counter()
-    trainer = train(cfg, progress=False)
+    trainer = train(cfg, progress=False, overlap=overlap, sinks=[tap] if profile else ())
     wall = time.perf_counter() - start
     tr, hist = trainer.tracker, trainer.history
     goal = trainer.spec.goal_subtasks[0] if trainer.spec.goal_subtasks else None
@@ -124,6 +226,7 @@ def bench_train(
         "steps_to_first_goal": tr.first_reach.get(goal) if goal else None,
         "steps_to_goal90": tr.steps_to_goal90,
         "wall_s": round(wall, 1),
+        "overlap": trainer.overlap,
         "env_steps_per_s": round(trainer.learner_driver.env_steps / wall),
         "update_s_fraction": round(sum(h["update_seconds"] for h in hist) / max(wall, 1e-9), 3),
         "first_reach": {s: tr.first_reach.get(s) for s in trainer.spec.topo_order},
@@ -136,6 +239,11 @@ def bench_train(
         out["commander_states_asked"] = trainer.commander.counters["states"]
         if trainer.commander.backend.counters:  # an LLM: calls, cache hits, fallbacks
             out["llm"] = dict(trainer.commander.backend.counters)
+    if profile and last:
+        out.update(update_profile(trainer, list(last)))
+        out["overlap_efficiency"] = round(out["env_steps_per_s"] / min(
+            out["update_only_env_steps_per_s"], out["rollout_only_env_steps_per_s"]), 3)  # fmt: skip
+    out["cpu_flags"] = cpu_flags()
     if eval_episodes:
         t0 = time.perf_counter()
         ev = evaluate(trainer, episodes=eval_episodes)

@@ -153,14 +153,19 @@ def work_redone(stats_file: Path, log_text: str) -> dict[str, int]:
     rows = [json.loads(line) for line in stats_file.read_text().splitlines() if line.strip()]
     resumes = [(int(n), int(s)) for n, s in _RESUMED.findall(log_text)]
     lost_updates = repeated_steps = 0
-    best_update = best_steps = 0
+    best_update = best_steps = prev = 0
     for r in rows:
-        if r["update"] <= best_update:  # a restarted learner counts again from its checkpoint
-            n, steps = resumes.pop(0) if resumes else (0, 0)
+        if r["update"] <= prev:  # a restarted learner counts again from its checkpoint
+            # its resume line names update r - 1; none: it started afresh (no checkpoint yet)
+            match = next((x for x in resumes if x[0] == r["update"] - 1), (0, 0))
+            if match in resumes:
+                resumes.remove(match)
+            n, steps = match
             lost_updates += best_update - n
             repeated_steps += max(0, best_steps - steps)
         best_update = max(best_update, r["update"])
         best_steps = max(best_steps, r["env_steps"])
+        prev = r["update"]
     return {"resumes": len(_RESUMED.findall(log_text)), "updates_lost": lost_updates,
             "env_steps_repeated": repeated_steps, "updates": best_update,
             "env_steps": best_steps}  # fmt: skip

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -44,6 +45,12 @@ class Trainer:
     sim: SimDriver
     learner_driver: LearnerDriver
     commander_driver: CommanderDriver
+    overlap: bool = False
+    """Collect rollout k+1 (in a thread, with the policy in hand) while the learner updates on
+    rollout k: policy lag 1, as the services run, each role on its own core. Off: strictly in
+    turn (a run that is a function of its seed; ``--deterministic`` implies it)."""
+    _collecting: threading.Thread | None = dataclasses.field(default=None, repr=False)
+    _collect_error: list = dataclasses.field(default_factory=list, repr=False)
 
     # what the run's parts are, for callers that look inside
     @property
@@ -83,17 +90,50 @@ class Trainer:
         return self.learner_driver.wall_s
 
     def step(self) -> dict[str, Any]:
-        """One update: the sim's rollout, then the learner's update on it."""
-        self.sim.step()
+        """One update: the sim's rollout, then the learner's update on it (with ``overlap``:
+        the update on the rollout collected during the previous update, while the sim
+        collects the next)."""
+        if not self.overlap:
+            self.sim.step()
+            stats = self.learner_driver.step(block=False)
+            assert stats is not None, "the learner had no rollout to train on"
+            return stats
+        if self._collecting is None:
+            self.sim.step()  # the first rollout, before any update
+        else:
+            self._join()
+        self._collecting = threading.Thread(target=self._collect, name="sim-0", daemon=True)
+        self._collecting.start()
         stats = self.learner_driver.step(block=False)
         assert stats is not None, "the learner had no rollout to train on"
         return stats
+
+    def _collect(self) -> None:
+        try:
+            self.sim.step()
+        except BaseException as exc:  # re-raised in the caller's thread by _join
+            self._collect_error.append(exc)
+
+    def _join(self) -> None:
+        if self._collecting is not None:
+            self._collecting.join()
+        if self._collect_error:
+            raise self._collect_error.pop()
+
+    def finish_collecting(self) -> None:
+        """Wait for the rollout in collection (an overlapped run's last one is not trained
+        on; its env steps are the sim's, not the learner's)."""
+        self._join()
+        self._collecting = None
 
     def save(self) -> Path:
         return self.learner_driver.save()
 
     def extra_state(self) -> dict:
-        """What the in-process checkpoint holds besides the learner's part."""
+        """What the in-process checkpoint holds besides the learner's part (an overlapped
+        run's rollout in collection is finished first: the envs are not saved mid-step; that
+        rollout is then not trained on after a resume)."""
+        self._join()
         return {"sims": {0: self.sim.state_dict()}, "commander": self.commander_driver.state_dict()}
 
     def restore(self, state: dict) -> None:
@@ -107,19 +147,22 @@ class Trainer:
 
 def build_trainer(cfg: TrainConfig, spec: WorldSpec | None = None, *, sinks=(),
                   deterministic: bool = False, tensorboard: str | Path | None = None,
-                  resume: bool = False, backend=None) -> Trainer:  # fmt: skip
+                  resume: bool = False, backend=None, overlap: bool = False) -> Trainer:  # fmt: skip
     """Wire the drivers on a local transport and start the learner (from the run's checkpoint
     when ``resume``). ``sinks`` see every message (recordings, taps); ``backend`` replaces the
-    configured commander backend (tests)."""
+    configured commander backend (tests); ``overlap`` (not with ``deterministic``): see
+    :class:`Trainer`, the two roles then share ``ppo.torch_threads`` (one each on 2)."""
     cfg.validate()
     spec = spec or load_world(cfg.world)
-    torch.set_num_threads(1 if deterministic else cfg.ppo.torch_threads)
+    overlap = overlap and not deterministic
+    threads = 1 if deterministic else cfg.ppo.torch_threads
+    torch.set_num_threads(max(1, threads // 2) if overlap else threads)
     run_dir = Path(cfg.run_dir or Path("runs") / cfg.name)
     transport = LocalTransport(spec, cfg.name, roundtrip=deterministic, sinks=list(sinks))
     sim = SimDriver(spec, cfg, transport, max_policy_lag=0)
     commander = CommanderDriver(spec, cfg, transport, backend=backend, inline=True)
     learner = LearnerDriver(spec, cfg, transport, run_dir=run_dir, tensorboard=tensorboard)
-    trainer = Trainer(cfg, spec, transport, sim, learner, commander)
+    trainer = Trainer(cfg, spec, transport, sim, learner, commander, overlap=overlap)
     learner.extra_state = trainer.extra_state
     connect(transport, sims=[sim], learner=learner, commander=commander)
     state = learner.start(resume=resume)
@@ -138,12 +181,13 @@ def train(
     tensorboard: str | Path | None = None,
     sinks=(),
     deterministic: bool = False,
+    overlap: bool = False,
 ) -> Trainer:
     """Train until the run is over (``cfg.total_steps`` env steps or ``stop_at_goal_rate``),
     ``max_updates``, or the callback returns True. Writes ``stats.jsonl`` and the checkpoint
     under the run directory; ``sinks`` (e.g. a :class:`RecordingSink`) see every message."""
     trainer = build_trainer(cfg, sinks=sinks, deterministic=deterministic, tensorboard=tensorboard,
-                            resume=resume)  # fmt: skip
+                            resume=resume, overlap=overlap)  # fmt: skip
     learner = trainer.learner_driver
     _heartbeats(trainer, pb.Heartbeat.STATE_RUNNING)
     bar = None
@@ -167,6 +211,7 @@ def train(
     finally:
         if bar is not None:
             bar.close()
+        trainer.finish_collecting()
         learner.finish()
         _heartbeats(trainer, pb.Heartbeat.STATE_STOPPING)
         trainer.commander_driver.close()  # an LLM backend persists its cache

@@ -1,4 +1,4 @@
-"""`dagcraft bench chaos`, a short schedule (slow, ~1.5 min on 2 cores): every kind of victim
+"""`dagcraft bench chaos`: a short schedule (slow, ~1.5 min on 2 cores): every kind of victim
 (the sim, the commander, the router, the commander and the learner at once, the monitor)
 SIGKILLed during one `dagcraft up --restart on-failure` run on an external router, on
 127.0.0.1 only. The run must finish its budget, the learner resume from its checkpoint, the
@@ -6,11 +6,11 @@ router outages be noted in the recording, and the messages lost stay a small fra
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
-from dagcraft.chaos import chaos, schedule
-
-pytestmark = pytest.mark.slow
+from dagcraft.chaos import chaos, schedule, work_redone
 
 SEED, MINUTES, EVERY_S = 11, 0.75, 10.0
 
@@ -24,6 +24,20 @@ def test_the_schedule_is_seeded_and_covers_every_victim() -> None:
     assert any(len(names) == 2 for _, names in plan)  # several at once too
 
 
+def test_work_redone_after_restarts(tmp_path) -> None:
+    """A learner killed before its first checkpoint starts afresh (30 updates redone); one
+    killed at update 60 resumes from the checkpoint of update 50 (10 redone)."""
+    rows = [*range(1, 31), *range(1, 61), *range(51, 81)]
+    (tmp_path / "stats.jsonl").write_text(
+        "".join(json.dumps({"update": u, "env_steps": 100 * u}) + "\n" for u in rows)
+    )
+    log = "learner: resumed at update 50 (policy version 50, 5000 env steps) from x\n"
+    r = work_redone(tmp_path / "stats.jsonl", log)
+    assert r == {"resumes": 1, "updates_lost": 40, "env_steps_repeated": 4000, "updates": 80,
+                 "env_steps": 8000}  # fmt: skip
+
+
+@pytest.mark.slow
 def test_a_short_chaos_run_finishes(tmp_path) -> None:
     r = chaos(MINUTES, SEED, every_s=EVERY_S, total_steps=1_500_000, run_dir=tmp_path / "run",
               log_file=str(tmp_path / "stack.log"))  # fmt: skip

@@ -1,0 +1,68 @@
+"""In-process overlap (`dagcraft train`'s default): the sim collects rollout k+1 in a thread
+while the learner updates on rollout k, policy lag 1 as in the services; off (and with
+--deterministic) the loop is strictly in turn, a function of the seed."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from dagcraft.config import load_config
+from dagcraft.train import build_trainer, train
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def small(name: str, run_dir: Path, **kw):
+    cfg = load_config(CONFIGS / f"{name}.yaml")
+    cfg.num_envs, cfg.num_steps = 8, 16
+    cfg.ppo.num_epochs, cfg.ppo.torch_threads = 2, 2
+    cfg.log_every, cfg.run_dir = 1000, str(run_dir)
+    for k, v in kw.items():
+        setattr(cfg, k, v)
+    return cfg
+
+
+@pytest.mark.parametrize("name", ["hrl_oracle", "mixing_scripted"])
+def test_overlapped_run_trains_with_lag_one_and_resumes(tmp_path, name) -> None:
+    cfg = small(name, tmp_path)
+    tr = train(cfg, progress=False, max_updates=6, overlap=True)
+    assert tr.overlap and tr._collecting is None  # the last collection was waited for
+    lags = [h["policy_lag"] for h in tr.history]
+    assert len(lags) == 6 and set(lags) <= {0, 1} and lags.count(1) >= 4, lags
+    assert tr.learner.updates == 6
+    # the sim collected one rollout more than the learner trained on
+    assert tr.sim.sent == 7
+    rows = [json.loads(x) for x in (tmp_path / "stats.jsonl").read_text().splitlines()]
+    assert [r["update"] for r in rows] == [1, 2, 3, 4, 5, 6]
+    tr.save()
+    again = train(cfg, resume=True, progress=False, max_updates=2, overlap=True)
+    assert [h["update"] for h in again.history][-2:] == [7, 8]
+
+
+def test_in_turn_and_deterministic_runs_do_not_overlap(tmp_path) -> None:
+    cfg = small("hrl_oracle", tmp_path)
+    tr = train(cfg, progress=False, max_updates=3)  # the function's default: in turn
+    assert not tr.overlap and {h["policy_lag"] for h in tr.history} == {0}
+    det = build_trainer(small("hrl_oracle", tmp_path / "d"), deterministic=True, overlap=True)
+    assert not det.overlap
+
+
+def test_an_error_in_the_collecting_thread_reaches_the_caller(tmp_path) -> None:
+    tr = build_trainer(small("hrl_oracle", tmp_path), overlap=True)
+    collect, calls = tr.sim.worker.collect, []
+
+    def third_fails():
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("env exploded")
+        return collect()
+
+    tr.sim.worker.collect = third_fails
+    tr.step()  # rollout 0 here, rollout 1 in the thread
+    tr.step()  # update on rollout 1 while rollout 2 fails in the thread
+    with pytest.raises(RuntimeError, match="env exploded"):
+        tr.step()
+    assert len(calls) == 3
