@@ -23,6 +23,12 @@ CHECKPOINT = "checkpoint.pt"
 commander's too)."""
 
 
+EMA_MODES = ("per_update", "per_reply")
+"""``mixing.ema_mode`` values."""
+KL_GUARDS = ("minibatch", "epoch_mean")
+"""``ppo.kl_guard`` values."""
+
+
 @dataclass(frozen=True)
 class MixingConfig:
     """Mixing Board settings; the defaults are the thesis's Table 3 values."""
@@ -35,6 +41,11 @@ class MixingConfig:
     """Blend new weights into the active ones by an EMA (eq. 21); False applies them at once."""
     ema_alpha: float = 0.2
     """EMA coefficient alpha of eq. 21 (weight of the new vector)."""
+    ema_mode: str = "per_update"
+    """When eq. 21 blends: 'per_update' (every PPO update moves the weights in force alpha of
+    the way toward the latest reply's vector, so a directive "takes roughly 5 updates to fully
+    propagate", 5.5.1) or 'per_reply' (one step per applied reply, then the weights stay until
+    the next reply: the behaviour before 2026-12-18). docs/decisions.md, Mixing Board."""
     logit_clip: float = 3.0
     """w_max: each logit is clipped to [-logit_clip, logit_clip]."""
     logit_sum_clip: float = 15.0
@@ -93,6 +104,10 @@ class MixingConfig:
             (self.tau > 0, "tau must be > 0"),
             (self.budget is None or self.budget > 0, "budget must be > 0 (or None)"),
             (0 < self.ema_alpha <= 1, "ema_alpha must be in (0, 1]"),
+            (
+                self.ema_mode in EMA_MODES,
+                f"ema_mode must be 'per_update' or 'per_reply', got {self.ema_mode!r}",
+            ),
             (self.logit_clip > 0, "logit_clip must be > 0"),
             (self.logit_sum_clip > 0, "logit_sum_clip must be > 0"),
             (self.plateau_window >= 1, "plateau_window must be >= 1"),
@@ -138,7 +153,12 @@ class PPOConfig:
     max_grad_norm: float = 0.5
     """Global gradient-norm clip."""
     target_kl: float | None = 0.015
-    """Abort the remaining epochs once the epoch's mean approx-KL exceeds this (Listing 5); null: off."""
+    """The target-KL guard's threshold (Listing 5; how it is tested: ``kl_guard``); null: off."""
+    kl_guard: str = "minibatch"
+    """How the guard reads the k3 approx-KL: 'minibatch' (Listing 5: the first minibatch whose
+    estimate exceeds target_kl is not applied and the update ends there, mid-epoch) or
+    'epoch_mean' (the mean over an epoch's minibatches, tested after the epoch: the behaviour
+    before 2026-12-18). docs/decisions.md, MAPPO."""
     norm_adv: bool = True
     """Normalize advantages per minibatch."""
     clip_vloss: bool = False
@@ -306,6 +326,8 @@ class TrainConfig:
             (self.ppo.num_epochs >= 1, "ppo.num_epochs", "must be >= 1"),
             (self.ppo.activation in ("relu", "tanh"), "ppo.activation", "must be 'relu' or 'tanh'"),
             (self.ppo.bf16 in ("auto", "on", "off"), "ppo.bf16", "must be 'auto', 'on' or 'off'"),
+            (self.ppo.kl_guard in KL_GUARDS, "ppo.kl_guard",
+             f"must be 'minibatch' or 'epoch_mean', got {self.ppo.kl_guard!r}"),
             (self.hrl.staleness in ("fixed", "progress"), "hrl.staleness", "must be 'fixed' or 'progress'"),
             (self.commander.backend in ("oracle", "random", "fake", "none", "scripted", *LLM_BACKENDS),
              "commander.backend", f"unknown backend {self.commander.backend!r}"),

@@ -1,6 +1,8 @@
 # HRL (the Meta-Controller, chapter 6) with the DAG oracle: the programmed commander and the
 # reference the four LLM columns of Tables 8 and 9 are compared with. Fixed budget, no early
-# stop, so every seed has the same number of updates for Table 9.
+# stop, so every seed has the same number of updates for Table 9. The target-KL guard is
+# Listing 5's (ppo.kl_guard: minibatch, the default since 2026-12-18); hrl_oracle_epoch_mean is
+# the epoch-mean guard the earlier figures used.
 name: hrl_oracle
 description: HRL Meta-Controller, DAG oracle commander
 thesis: Tables 8, 9 (reference for the four HRL columns); Figures 22-26

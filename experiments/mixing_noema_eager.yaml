@@ -13,7 +13,7 @@ overrides:
     cooldown: 10
   ppo:
     torch_threads: 1  # a shared 2-core machine: one thread stalls less when others hold the cores
-seeds: [0]
+seeds: [0, 1, 2]
 run: in-process
 budget: 2500000
 needs: []

@@ -14,7 +14,7 @@ from dagcraft.config import HRLConfig, PPOConfig, TrainConfig
 from dagcraft.layout import N_ACTIONS, obs_from_state
 from dagcraft.rollout import Rollout
 from dagcraft.services.commander.core import Commander, OracleBackend
-from dagcraft.services.learner.mappo import MAPPOLearner
+from dagcraft.services.learner.mappo import MAPPOLearner, minibatch_size
 from dagcraft.services.sim.core import CraftSim
 from dagcraft.services.sim.worker import SimWorker
 from dagcraft.world import load_world
@@ -95,7 +95,7 @@ def test_one_update_is_finite_and_bumps_the_policy_version():
 
 
 def test_target_kl_guard_stops_after_the_first_epoch():
-    cfg = small_cfg(target_kl=1e-9, num_epochs=4, lr=1e-2)
+    cfg = small_cfg(target_kl=1e-9, num_epochs=4, lr=1e-2, kl_guard="epoch_mean")
     learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)
     stats = learner.update(collect(learner, cfg))
     assert stats["early_stop"] is True
@@ -104,6 +104,71 @@ def test_target_kl_guard_stops_after_the_first_epoch():
     assert stats["approx_kl_max"] > 1e-9
     stats = learner.update(collect(learner, cfg, seed=1))
     assert stats["kl_early_stops_total"] == 2 == learner.kl_early_stops
+
+
+class StepCounter:
+    """Counts the optimizer steps an update takes (one per applied minibatch)."""
+
+    def __init__(self, learner: MAPPOLearner):
+        self.n, step = 0, learner.optimizer.step
+
+        def counted(*args, **kwargs):
+            self.n += 1
+            return step(*args, **kwargs)
+
+        learner.optimizer.step = counted
+
+
+def scripted_kl(monkeypatch, values):
+    """The guard reads ``values`` (then 0) as the minibatches' approx-KL, in order."""
+    it = iter(values)
+    monkeypatch.setattr(MAPPOLearner, "_approx_kl", staticmethod(lambda *_: next(it, 0.0)))
+
+
+@pytest.mark.parametrize(
+    ("guard", "kls", "steps", "epochs", "stop"),
+    [
+        # Listing 5: the third minibatch's estimate is over 0.015, so its step is not taken
+        ("minibatch", [0.001, 0.002, 0.5], 2, 1, True),
+        # the epoch mean (0.126 over 4 minibatches) is over too, but only after the epoch
+        ("epoch_mean", [0.001, 0.002, 0.5], 4, 1, True),
+        # a spike the epoch mean hides (0.0108 < 0.015): epoch_mean runs every epoch
+        ("minibatch", [0.001, 0.001, 0.04, 0.001], 2, 1, True),
+        ("epoch_mean", [0.001, 0.001, 0.04, 0.001], 16, 4, False),
+        # a spike in the second epoch: the minibatch guard stops there, mid-epoch
+        ("minibatch", [0.001] * 5 + [0.02], 5, 2, True),
+    ],
+)  # fmt: skip
+def test_kl_guard_modes(monkeypatch, guard, kls, steps, epochs, stop):
+    cfg = small_cfg(target_kl=0.015, num_epochs=4, num_minibatches=4, kl_guard=guard)
+    learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    ro = collect(learner, cfg)
+    assert minibatch_size(ro.real_steps(), 4) * 4 == ro.real_steps()  # 4 minibatches an epoch
+    scripted_kl(monkeypatch, kls)
+    counter = StepCounter(learner)
+    stats = learner.update(ro)
+    assert (counter.n, stats["epochs_run"], stats["early_stop"]) == (steps, epochs, stop)
+    assert stats["kl_early_stops_total"] == learner.kl_early_stops == int(stop)
+    assert stats["approx_kl_max"] == max(kls)  # the stopping minibatch's estimate is counted
+
+
+def test_minibatch_kl_guard_stops_mid_epoch_on_a_real_update():
+    # one big Adam step moves the policy: the next minibatch's k3 estimate is far over 1e-6
+    # (the first one's is ~0: the rollout was acted by the same fp32 actor)
+    cfg = small_cfg(target_kl=1e-6, num_epochs=4, lr=1e-2, bf16="off", kl_guard="minibatch")
+    learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    ro = collect(learner, cfg)
+    counter = StepCounter(learner)
+    stats = learner.update(ro)
+    assert stats["early_stop"] and stats["epochs_run"] == 1
+    assert counter.n == 1 and stats["approx_kl_max"] > 1e-6
+    assert learner.kl_early_stops == 1
+
+
+def test_kl_guard_is_validated():
+    with pytest.raises(ValueError, match=r"ppo\.kl_guard"):
+        MAPPOLearner(SPEC, PPOConfig(kl_guard="epoch"))
+    assert PPOConfig().kl_guard == "minibatch"  # Listing 5 (docs/decisions.md)
 
 
 def test_no_target_kl_runs_every_epoch():

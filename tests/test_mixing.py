@@ -614,7 +614,7 @@ def run_until_fire(board, completion=None, start=0, limit=200):
 
 
 def test_board_end_to_end_with_the_scripted_backend():
-    board = MixingBoard(SPEC, backend=ScriptedWeights(SPEC))
+    board = MixingBoard(SPEC, MixingConfig(ema_mode="per_reply"), backend=ScriptedWeights(SPEC))
     assert board.backend_name == "scripted"
     before = board.weights.copy()
     assert before.sum() == pytest.approx(7.0)
@@ -637,9 +637,47 @@ def test_board_end_to_end_with_the_scripted_backend():
     assert vec["trigger"] == "plateau" and vec["intervention_id"] == 1
     assert vec["ema_weights"] == out["weights"]
     assert 0.0 < out["lambda"] <= 1.0
-    # no new reply: the weights stay
-    out = board.on_update(u + 2, flat(0.5), [0.1, 0.1], [1.0, 1.0], -0.5)
-    assert out["intervention"] is None and out["weights"] == w.tolist()
+    # per_reply: no new reply, the weights stay (for good: 20% of the way, as before 2026-12-18)
+    for k in range(2, 30):
+        out = board.on_update(u + k, flat(0.5), [0.1, 0.1], [1.0, 1.0], -0.5)
+        assert out["intervention"] is None and out["weights"] == w.tolist()
+
+
+def test_ema_per_update_carries_one_reply_to_its_target_in_about_five_updates():
+    # 5.5.1: "each new directive from the Commander takes roughly 5 updates to fully
+    # propagate into the environment": eq. 21 every update toward the latest reply's vector
+    assert MixingConfig().ema_mode == "per_update"  # the default (docs/decisions.md)
+    board = MixingBoard(SPEC, backend=ScriptedWeights(SPEC))
+    before = board.weights.copy()
+    soft = softmax_budget(clip_logits(ScriptedWeights(SPEC).logits))
+    u, _ = run_until_fire(board, limit=30)
+    gaps = []
+    for k in range(1, 21):
+        out = board.on_update(u + k, flat(0.5), [0.1, 0.1], [1.0, 1.0], -0.5)
+        assert (out["intervention"] is not None) == (k == 1)  # one reply only
+        assert out["trigger"] is None  # the cooldown keeps it the only one
+        w = np.array(out["weights"])
+        assert w.sum() == pytest.approx(7.0)
+        assert w == pytest.approx(soft + 0.8**k * (before - soft))  # eq. 21, k updates on
+        gaps.append(float(np.abs(w - soft).max() / np.abs(before - soft).max()))
+    assert gaps[0] == pytest.approx(0.8)  # the reply's own update: the per-reply step
+    assert all(b < a for a, b in itertools.pairwise(gaps))
+    assert gaps[4] == pytest.approx(0.8**5) and gaps[4] < 0.35  # ~5 updates: 2/3 of the way
+    assert gaps[19] < 0.012  # and then it is there
+    assert board.counters["interventions"] == 1
+
+
+def test_ema_mode_is_validated_and_named_in_the_error():
+    with pytest.raises(ValueError, match="ema_mode"):
+        MixingConfig(ema_mode="per_step")
+    from dagcraft.config import ConfigError, config_from_text
+
+    with pytest.raises(ConfigError, match=r"<string>:3: mixing\.ema_mode: .*per_update.*per_reply"):
+        config_from_text("mode: mixing\nmixing:\n  ema_mode: always\n")
+    with pytest.raises(ConfigError, match=r"<string>:2: ppo\.kl_guard: .*minibatch.*epoch_mean"):
+        config_from_text("ppo:\n  kl_guard: epoch\n")
+    cfg = config_from_text("mixing:\n  ema_mode: per_reply\nppo:\n  kl_guard: epoch_mean\n")
+    assert (cfg.mixing.ema_mode, cfg.ppo.kl_guard) == ("per_reply", "epoch_mean")
 
 
 def test_board_leaves_a_mastered_run_alone():
@@ -729,10 +767,12 @@ def test_board_counts_unknown_keys_parse_failures_and_backend_failures():
     assert out["intervention"]["unknown_keys"] == ["w_workbench"]
     assert board.counters["unknown_keys"] == 1
     u, _ = run_until_fire(board, start=u + 2, limit=30)
-    w = board.weights.copy()
+    w, target = board.weights.copy(), board.target.copy()
     out = board.on_update(u + 1, flat(0.5), 0.1, 1.0, -0.5)
     assert out["parse_error"] and board.counters["parse_failures"] == 1
-    assert board.weights.tolist() == w.tolist()
+    # nothing of the bad reply: one more per-update step toward the last good reply's vector
+    assert board.weights.tolist() == ema(target, w, 0.2).tolist()
+    assert board.target.tolist() == target.tolist()
 
     sleeps = []
     board = MixingBoard(SPEC, backend=llm_backend(Flaky(99)), sleep=sleeps.append, threaded=False)
@@ -780,7 +820,7 @@ def test_board_rollback_restores_the_previous_weights():
 
 
 def test_board_without_rollback_keeps_bad_weights():
-    board = MixingBoard(SPEC, backend=ScriptedWeights(SPEC))
+    board = MixingBoard(SPEC, MixingConfig(ema_mode="per_reply"), backend=ScriptedWeights(SPEC))
     u, _ = run_until_fire(board, limit=30)
     board.on_update(u + 1, flat(0.5), 0.1, 1.0, -0.5)
     w = board.weights.copy()
@@ -805,3 +845,84 @@ def test_board_rejects_a_missing_lambda_subtask():
         MixingBoard(SPEC, MixingConfig(lambda_trigger_subtask="castle"))
     with pytest.raises(ValueError, match="does not answer weight queries"):
         MixingBoard(SPEC, backend=OracleBackend(SPEC))
+
+
+# ---- checkpoints -------------------------------------------------------------------------------
+
+
+def stats_stream(start, n):
+    """Statistics that keep the (eager) trigger firing and the rollback busy: a plateau, TD
+    variance spikes every third update, a reward that drops after each spike."""
+    for u in range(start, start + n):
+        spike = u % 3 == 0
+        yield u, flat(0.5), [0.1, 0.1], [5.0 + u if spike else calm(u)] * 2, -0.5 - 0.3 * spike
+
+
+@pytest.mark.parametrize("mode", ["per_update", "per_reply"])
+def test_board_state_dict_resumes_mid_run(mode):
+    import pickle
+
+    cfg = MixingConfig(ema_mode=mode, rollback=True, rollback_window=3, rollback_drop=0.0,
+                       cooldown=2, min_history=2, plateau_window=2, lambda_trigger_rate=0.4,
+                       lambda_decay_updates=10)  # fmt: skip
+    a = MixingBoard(SPEC, cfg, backend=ScriptedWeights(SPEC))
+    u, _ = run_until_fire(a, limit=30)  # a reply is pending: it applies at the next update
+    assert a.bridge.state_dict()["pending"]
+    states = {}
+    outs_a = []
+    for k, args in enumerate(stats_stream(u + 1, 40)):
+        if k in (0, 7, 20):  # pending reply; mid-EMA and armed; later
+            states[k] = pickle.loads(pickle.dumps(a.state_dict()))  # as a checkpoint would
+        outs_a.append(a.on_update(*args))
+    assert a.counters["interventions"] >= 3 and a.counters["rollbacks"] >= 1
+    for k, state in states.items():
+        b = MixingBoard(SPEC, cfg, backend=ScriptedWeights(SPEC))
+        b.load_state_dict(state)
+        outs_b = [b.on_update(*args) for args in list(stats_stream(u + 1, 40))[k:]]
+        assert outs_b == outs_a[k:], k
+        assert b.weights.tolist() == a.weights.tolist() and b.counters == a.counters
+    # the control: a fresh board fed the same statistics goes elsewhere
+    fresh = MixingBoard(SPEC, cfg, backend=ScriptedWeights(SPEC))
+    assert [fresh.on_update(*args) for args in stats_stream(u + 1, 40)] != outs_a
+    with pytest.raises(ValueError, match="weights for"):
+        MixingBoard(SPEC, cfg).load_state_dict({**states[0], "weights": [1.0, 2.0]})
+
+
+def test_a_threaded_bridge_asks_again_what_was_in_flight_at_the_checkpoint():
+    gate = threading.Event()
+
+    def slow(prompt):
+        gate.wait(5)
+        return '{"w_wood": 2}'
+
+    with WeightBridge(llm_backend(slow)) as bridge:
+        bridge.submit("report 1", tag="t1")
+        state = bridge.state_dict()
+        assert state["inflight"] == [("report 1", "t1")] and state["pending"] == []
+        gate.set()
+        assert bridge.wait_idle(5)
+    with WeightBridge(llm_backend(lambda p: '{"w_wood": 3}')) as resumed:
+        resumed.load_state_dict(state)
+        assert resumed.wait_idle(5)
+        (reply,) = resumed.take_pending()
+        assert (reply.prompt, reply.tag, reply.text) == ("report 1", "t1", '{"w_wood": 3}')
+        assert resumed.counters["submitted"] == 1  # asked again, not counted twice
+
+
+def test_backend_state_keeps_the_prompt_cache_and_counters():
+    backend = llm_backend(lambda p: '{"w_wood": 1}')
+    for prompt in ("a", "b", "a"):
+        backend.ask_weights(prompt)
+    state = backend.state_dict()
+    assert len(state["cache"]) == 2 and state["counters"]["cache_hits"] == 1
+    calls = []
+    resumed = llm_backend(lambda p: calls.append(p) or '{"w_wood": 9}')
+    resumed.load_state_dict(state)
+    assert resumed.ask_weights("b") == ('{"w_wood": 1}', True) and calls == []  # a cache hit
+    assert resumed.counters["cache_hits"] == 2
+    assert list(resumed.cache.data) == [k for k, _ in state["cache"]][::-1]  # LRU order kept
+    scripted = ScriptedWeights(SPEC)
+    scripted.ask_weights("x")
+    other = ScriptedWeights(SPEC)
+    other.load_state_dict(scripted.state_dict())
+    assert other.calls == 1

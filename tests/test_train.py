@@ -3,6 +3,7 @@ errors, and evaluation."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 from pathlib import Path
@@ -154,6 +155,69 @@ def test_resume_continues_exactly_like_a_straight_run(tmp_path):
     for sa, sb in zip(stats_a, stats_b, strict=True):
         for key in STATS_KEYS - TIMING_KEYS - {"explained_variance"}:
             assert sa[key] == sb[key], (sa["update"], key)
+
+
+def eager_mixing(run_dir: Path, world: str) -> TrainConfig:
+    """The scripted Mixing Board, shrunk, with a trigger that fires within a few updates and
+    every stateful part switched on: per-update EMA, rollback, a lambda decay under way."""
+    cfg = small("mixing_scripted", run_dir)
+    cfg.world = world
+    cfg.mixing = dataclasses.replace(
+        cfg.mixing, plateau_window=1, plateau_eps=1.0, min_history=2, z_window=2, z_sigma=1e-6,
+        cooldown=1, rollback=True, rollback_window=2, rollback_drop=0.0,
+        lambda_trigger_rate=0.0, lambda_decay_updates=5, ema_mode="per_update",
+    )  # fmt: skip
+    return cfg
+
+
+MIXING_UPDATES, MIXING_CUT = 8, 4
+
+
+def mixing_state(tr) -> dict:
+    """What must be the same in a resumed and a straight Mixing run after the last update."""
+    b = tr.board
+    return {
+        "weights": b.weights.tolist(), "target": None if b.target is None else b.target.tolist(),
+        "lambda": b.lambda_value, "counters": dict(b.counters), "eta": b.trigger.eta,
+        "cooldown": b.trigger.cooldown_left, "var": list(b.trigger.var),
+        "rollback": list(b.rollback.history), "memory": [it.id for it in b.memory],
+        "planner": tr.worker.planner.weights.tolist(), "sim_lambda": tr.worker.shaping_lambda,
+        "backend_calls": tr.commander_driver.backend.calls,
+    }  # fmt: skip
+
+
+def test_a_resumed_mixing_run_equals_a_straight_one(tmp_path):
+    world = short_episode_world(tmp_path)
+    a = train(eager_mixing(tmp_path / "a", world), progress=False, max_updates=MIXING_UPDATES)
+    # the board changed state on both sides of the cut: interventions, the EMA and lambda moving
+    applied = [it.update for it in a.board.memory]
+    assert any(u <= MIXING_CUT for u in applied) and any(u > MIXING_CUT for u in applied), applied
+    assert a.board.counters["rollbacks"] + a.board.counters["interventions"] >= 3
+
+    first = train(eager_mixing(tmp_path / "b", world), progress=False, max_updates=MIXING_CUT)
+    cut = mixing_state(first)
+    assert cut["weights"] != [1.0] * len(a.spec.targets) and cut["lambda"] < 1.0
+    ckpt = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
+    assert ckpt["commander"]["board"]["weights"].tolist() == cut["weights"]
+    b = train(eager_mixing(tmp_path / "b", world), resume=True, progress=False,
+              max_updates=MIXING_UPDATES - MIXING_CUT)  # fmt: skip
+    assert b.learner.updates == MIXING_UPDATES
+    assert mixing_state(b) == mixing_state(a)
+    for net in ("actor", "critic"):
+        sa, sb = getattr(a.learner, net).state_dict(), getattr(b.learner, net).state_dict()
+        assert all(torch.equal(sa[k], sb[k]) for k in sa), net
+    stats_a, stats_b = read_stats(tmp_path / "a"), read_stats(tmp_path / "b")
+    assert [s["update"] for s in stats_b] == list(range(1, MIXING_UPDATES + 1))
+    for sa, sb in zip(stats_a, stats_b, strict=True):
+        for key in STATS_KEYS - TIMING_KEYS - {"explained_variance"}:
+            assert sa[key] == sb[key], (sa["update"], key)
+
+    # the control: the same resume without the board's part of the checkpoint goes elsewhere
+    ckpt["commander"]["board"] = None
+    torch.save(ckpt, tmp_path / "b" / "checkpoint.pt")
+    c = train(eager_mixing(tmp_path / "b", world), resume=True, progress=False,
+              max_updates=MIXING_UPDATES - MIXING_CUT)  # fmt: skip
+    assert mixing_state(c) != mixing_state(a)
 
 
 def test_resume_without_a_checkpoint_fails(tmp_path):

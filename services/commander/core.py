@@ -9,6 +9,8 @@ never probe (``tests/test_backend_contract.py`` runs every backend through it). 
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import dataclasses
 import json
 from typing import Any
@@ -79,6 +81,32 @@ class Backend:
     def close(self) -> None:
         """Persist what should outlive the run and release clients."""
 
+    def state_dict(self) -> dict[str, Any]:
+        """What a resumed run needs from the backend (checkpointed with the learner's part, in
+        process): the counters, the display names and, for a backend with a prompt cache
+        (``self.cache``, whose ``data`` maps keys to replies in LRU order, as the LLM
+        backend's), the cached replies. Subclasses add their own state."""
+        # a backend answering on another thread (the LLM's, behind the board's bridge) guards
+        # its cache with ``_lock``: copy under it
+        with getattr(self, "_lock", None) or contextlib.nullcontext():
+            state: dict[str, Any] = {"counters": dict(self.counters),
+                                     "display_names": dict(self.display_names)}  # fmt: skip
+            cache = getattr(self, "cache", None)
+            if cache is not None:
+                state["cache"] = copy.deepcopy(list(cache.data.items()))
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`. Cached replies are put back in their LRU order, after
+        whatever the backend loaded itself (a persisted cache file keeps its other entries)."""
+        with getattr(self, "_lock", None) or contextlib.nullcontext():
+            self.counters.update(state.get("counters", {}))
+            self.display_names.update(state.get("display_names", {}))
+            cache = getattr(self, "cache", None)
+            if cache is not None:
+                for key, value in copy.deepcopy(state.get("cache", [])):
+                    cache.put(key, value)
+
 
 class OracleBackend(Backend):
     """The DAG oracle: a table lookup over inventories (the thesis's programmed commander)."""
@@ -138,6 +166,14 @@ class RandomFeasibleBackend(Backend):
                           and spec.option_feasible(o.index, bits)] or [spec.idle_index]
                          for a in range(spec.n_agents)] for bits in range(n)]  # fmt: skip
 
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        if "rng" in state:
+            self.rng.bit_generator.state = state["rng"]
+
     def decide(self, states: list[State]) -> list[Decision]:
         out = []
         for st in states:
@@ -187,6 +223,13 @@ class ScriptedWeights(Backend):
     def drain_records(self) -> list[QueryRecord]:
         out, self._records = self._records, []
         return out
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "calls": self.calls}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.calls = state.get("calls", self.calls)
 
 
 class Commander:

@@ -175,11 +175,26 @@ class CommanderDriver:
 
     # ---- lifecycle --------------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        return {"counters": dict(self.commander.counters) if self.commander else {}}
+        """The commander's part of an in-process checkpoint: the dedup's counters, the backend's
+        state (counters, prompt cache), the Mixing Board's (weights in force, EMA target,
+        trigger, rollback, lambda schedule, memory, replies not applied yet) and this driver's
+        counters."""
+        return {
+            "counters": dict(self.commander.counters) if self.commander else {},
+            "driver_counters": dict(self.counters),
+            "backend": self.backend.state_dict() if self.backend is not None else None,
+            "board": self.board.state_dict() if self.board is not None else None,
+        }
 
     def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict` (an older checkpoint without some part leaves it fresh)."""
         if self.commander is not None:
             self.commander.counters.update(state.get("counters", {}))
+        self.counters.update(state.get("driver_counters", {}))
+        if self.backend is not None and state.get("backend") is not None:
+            self.backend.load_state_dict(state["backend"])
+        if self.board is not None and state.get("board") is not None:
+            self.board.load_state_dict(state["board"])
 
     def close(self) -> None:
         """Persist the LLM cache (when configured), close the backend's client, stop the board."""

@@ -3,8 +3,11 @@
 ``MAPPOLearner.update(rollout)`` reads top to bottom like CleanRL's ppo.py: values of the
 whole rollout in one critic pass, GAE, flatten, epochs x shuffled minibatches of the clipped
 surrogate + value loss - entropy bonus, gradient clipping, and the target-KL guard of the
-thesis (Listing 5): when an epoch's mean approx-KL exceeds ``target_kl`` the remaining epochs
-are skipped and the early stop is counted. Paused transitions (mask False) are left out.
+thesis (Listing 5) on CleanRL's k3 estimator ``(ratio - 1) - log ratio``: with ``kl_guard:
+minibatch`` the first minibatch whose estimate exceeds ``target_kl`` is not applied and the
+update ends there (Listing 5's ``break``); with ``epoch_mean`` the remaining epochs are skipped
+once an epoch's mean estimate exceeds it. Either way the update counts one early stop. Paused
+transitions (mask False) are left out.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dagcraft.config import PPOConfig
+from dagcraft.config import KL_GUARDS, PPOConfig
 from dagcraft.layout import N_ACTIONS, obs_from_state
 from dagcraft.nets import Actor, Critic
 from dagcraft.rollout import Rollout
@@ -59,6 +62,10 @@ def minibatch_size(size: int, num_minibatches: int) -> int:
 
 class MAPPOLearner:
     def __init__(self, spec: WorldSpec, ppo: PPOConfig, *, obs_mode: str = "hrl", seed: int = 0):
+        if ppo.kl_guard not in KL_GUARDS:
+            raise ValueError(
+                f"ppo.kl_guard must be one of {', '.join(KL_GUARDS)}, got {ppo.kl_guard!r}"
+            )
         self.spec, self.cfg, self.obs_mode = spec, ppo, obs_mode
         torch.manual_seed(seed)
         self.n_opt = len(spec.options)
@@ -110,6 +117,7 @@ class MAPPOLearner:
         mb_size = minibatch_size(size, cfg.num_minibatches)
 
         kls, clipfracs, early_stop, epochs_run = [], [], False, 0
+        per_minibatch = cfg.target_kl is not None and cfg.kl_guard == "minibatch"
         pg_l = v_l = ent = torch.zeros(())
         for _epoch in range(cfg.num_epochs):
             perm = torch.randperm(size, generator=self.gen)
@@ -123,8 +131,11 @@ class MAPPOLearner:
                 logratio = new_logp - b_logp[mb]
                 ratio = logratio.exp()
                 with torch.no_grad():
-                    epoch_kls.append(((ratio - 1) - logratio).mean().item())
+                    epoch_kls.append(self._approx_kl(ratio, logratio))
                     clipfracs.append(((ratio - 1.0).abs() > cfg.clip_eps).float().mean().item())
+                if per_minibatch and epoch_kls[-1] > cfg.target_kl:
+                    early_stop = True  # Listing 5: this minibatch's step is not taken
+                    break
                 mb_adv = b_adv[mb]
                 if cfg.norm_adv:
                     mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
@@ -145,8 +156,11 @@ class MAPPOLearner:
                 nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
                 self.optimizer.step()
             kls.extend(epoch_kls)
-            epochs_run += 1
-            if cfg.target_kl is not None and float(np.mean(epoch_kls)) > cfg.target_kl:
+            epochs_run += 1  # an epoch the minibatch guard ended counts as run
+            if early_stop:
+                break
+            guard = cfg.target_kl is not None and not per_minibatch
+            if guard and float(np.mean(epoch_kls)) > cfg.target_kl:
                 early_stop = True
                 break
         self.kl_early_stops += early_stop
@@ -176,6 +190,11 @@ class MAPPOLearner:
             "update_seconds": time.perf_counter() - start,
             "samples": size,
         }
+
+    @staticmethod
+    def _approx_kl(ratio: torch.Tensor, logratio: torch.Tensor) -> float:
+        """CleanRL's k3 estimate of KL(old || new) over a minibatch (>= 0, low variance)."""
+        return ((ratio - 1) - logratio).mean().item()
 
     # ---- weights and checkpoints ---------------------------------------------------------------
     def policy_state(self) -> dict:

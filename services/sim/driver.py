@@ -14,6 +14,7 @@ Inbound (from any thread; the transport calls them): :meth:`on_policy`, :meth:`o
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import threading
 import time
@@ -274,7 +275,16 @@ class SimDriver:
 
     # ---- checkpointing ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        return {"worker": self.worker.state_dict(), "sent": self.sent, "base": self.base}
+        """The worker's envs (and, Mixing, the weights and lambda_t in force), plus the Mixing
+        weights received for the next rollout and not applied yet."""
+        with self._lock:
+            pending = dataclasses.asdict(self._weights) if self._weights is not None else None
+        return {"worker": self.worker.state_dict(), "sent": self.sent, "base": self.base,
+                "weights_pending": pending, "weights_update": self._weights_update}  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
         self.worker.load_state_dict(state["worker"])
+        self._weights_update = state.get("weights_update", self._weights_update)
+        if state.get("weights_pending") is not None:
+            with self._lock:
+                self._weights = WeightUpdate(**state["weights_pending"])

@@ -45,6 +45,7 @@ class GoalPlanner:
             ]
         )
         self.table = np.full((n_inv, a), -1, np.intp)
+        self.weights: np.ndarray | None = None  # the weights the table was made for
 
     def set_weights(self, weights: np.ndarray) -> np.ndarray:
         """Recompute the goal of every agent for every inventory; returns the table."""
@@ -71,6 +72,7 @@ class GoalPlanner:
                 goals[pull, b] = g[pull]
                 placed[pull, b] = True
         self.table = goals
+        self.weights = w.copy()
         return goals
 
     def goals(self, bits: np.ndarray) -> np.ndarray:

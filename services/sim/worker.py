@@ -232,6 +232,8 @@ class SimWorker:
             "gen": self.gen.get_state(),
             "env_steps": self.env_steps,
             "policy_version": self.policy_version,
+            "shaping_lambda": self.shaping_lambda,
+            "planner_weights": self.planner.weights.copy() if self.planner is not None else None,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -242,6 +244,9 @@ class SimWorker:
         self.gen.set_state(state["gen"])
         self.env_steps = state["env_steps"]
         self.policy_version = state["policy_version"]
+        self.shaping_lambda = state.get("shaping_lambda", self.shaping_lambda)
+        if self.planner is not None and state.get("planner_weights") is not None:
+            self.planner.set_weights(state["planner_weights"])  # the goals are in the sim state
         self.sim.build_obs()
 
 

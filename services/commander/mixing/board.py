@@ -3,6 +3,7 @@ to the commander backend (5.7)."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import queue
@@ -83,6 +84,8 @@ class WeightBridge:
         self._idle = threading.Condition(self._lock)
         self._outstanding = 0
         self._pending: list[Reply] = []
+        self._inflight: dict[int, tuple[str, Any]] = {}  # submitted, not finished: seq -> item
+        self._seq = 0
         self._queue: queue.Queue = queue.Queue()
         self._closed = False
         self._thread: threading.Thread | None = None
@@ -97,11 +100,17 @@ class WeightBridge:
             raise RuntimeError("WeightBridge is closed")
         with self._lock:
             self.counters["submitted"] += 1
+        self._enqueue(prompt, tag)
+
+    def _enqueue(self, prompt: str, tag: Any) -> None:
+        with self._lock:
             self._outstanding += 1
+            seq, self._seq = self._seq, self._seq + 1
+            self._inflight[seq] = (prompt, tag)
         if self._thread is None:
-            self._process(prompt, tag)
+            self._process(seq, prompt, tag)
         else:
-            self._queue.put((prompt, tag))
+            self._queue.put((seq, prompt, tag))
 
     def take_pending(self) -> list[Reply]:
         """The replies finished since the last call, oldest first (and clear them)."""
@@ -119,6 +128,22 @@ class WeightBridge:
         """Block until every submitted query finished; False on timeout."""
         with self._idle:
             return self._idle.wait_for(lambda: self._outstanding == 0, timeout)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The counters, the finished replies not taken yet, and the queries still in flight
+        (asked again by :meth:`load_state_dict`: a reply is never lost to a checkpoint)."""
+        with self._lock:
+            return copy.deepcopy({"counters": self.counters, "pending": self._pending,
+                                  "inflight": [self._inflight[k] for k in sorted(self._inflight)]})  # fmt: skip
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict` (on a fresh bridge): in-flight queries are submitted again."""
+        state = copy.deepcopy(dict(state))
+        with self._lock:
+            self.counters.update(state["counters"])
+            self._pending = list(state["pending"])
+        for prompt, tag in state["inflight"]:
+            self._enqueue(prompt, tag)
 
     def invalidate(self, prompt: str) -> None:
         """Forget the backend's cached reply to ``prompt`` (it did not parse)."""
@@ -147,13 +172,14 @@ class WeightBridge:
                 return
             self._process(*item)
 
-    def _process(self, prompt: str, tag: Any) -> None:
+    def _process(self, seq: int, prompt: str, tag: Any) -> None:
         t0 = time.monotonic()
         reply = self._call(prompt, tag)
         reply.latency_s = time.monotonic() - t0
         with self._idle:
             self.counters["cache_hits"] += reply.cached
             self._pending.append(reply)
+            self._inflight.pop(seq, None)
             self._outstanding -= 1
             self._idle.notify_all()
 
@@ -227,6 +253,11 @@ class MixingBoard:
         self.K = cfg.budget_for(spec)
         n = len(spec.targets)
         self.weights = np.full(n, self.K / n, np.float64)
+        # ema_mode per_update: the latest reply's vector (after the guardrails), which every
+        # update blends the weights toward (None: no reply yet); the one before the armed
+        # intervention comes back with a rollback
+        self.target: np.ndarray | None = None
+        self._armed_target: np.ndarray | None = None
         self.aliases: dict[str, str] = dict(spec.display_names)
         self._shift: tuple[int, dict[str, str], bool] | None = None
         self.backend = backend
@@ -316,9 +347,11 @@ class MixingBoard:
     ) -> dict[str, Any]:
         """Process one update's statistics (completion: subtask -> rate in [0, 1]; TD stats per
         agent or already averaged). In order: replies that became pending are applied (the
-        newest successful one; parse -> clip -> softmax -> guardrails -> EMA), the rollback is
-        checked, the trigger runs (a fire submits a query, answered at a later boundary), and
-        lambda advances. Returns a dict: ``weights`` (list, sums to K), ``lambda``,
+        newest successful one; parse -> clip -> softmax -> guardrails -> EMA; with ``ema_mode:
+        per_update`` an update that applies no reply moves the weights one more EMA step toward
+        the latest reply's vector, 5.5.1), the rollback is checked, the trigger runs (a fire
+        submits a query, answered at a later boundary), and lambda advances. Returns a dict:
+        ``weights`` (list, sums to K), ``lambda``,
         ``budget_k``, ``subtasks`` (target names), ``intervention`` (the applied one as a dict,
         else None), ``weight_vector`` (WeightVector fields when the weights changed by an
         intervention or a rollback, else None), ``rolled_back``, ``trigger`` (the fired
@@ -350,11 +383,12 @@ class MixingBoard:
                 undone = self._armed_for
                 undone.rolled_back = True
                 self.weights = restore
+                self.target = self._armed_target
                 self.counters["rollbacks"] += 1
                 out["rolled_back"] = True
                 out["weight_vector"] = self._vector(undone, update, rolled_back=True)
             if not self.rollback.armed:
-                self._armed_for = None
+                self._armed_for = self._armed_target = None
 
         # 2. pending replies: apply the newest successful one
         replies = self.bridge.take_pending() if self.bridge is not None else []
@@ -380,6 +414,17 @@ class MixingBoard:
                 it = self._apply(update, parsed, reply, completion, td_m, td_v)
                 out["intervention"] = it.as_dict(self.spec)
                 out["weight_vector"] = self._vector(it, update, rolled_back=False)
+
+        # 2b. ema_mode per_update: an update that applied no reply and undid none moves the
+        # weights one more EMA step toward the latest reply's vector (eq. 21 every update)
+        if (
+            self.cfg.ema
+            and self.cfg.ema_mode == "per_update"
+            and self.target is not None
+            and out["intervention"] is None
+            and not out["rolled_back"]
+        ):
+            self.weights = ema(self.target, self.weights, self.cfg.ema_alpha)
 
         # 3. the critic trigger
         res = self.trigger.update(completion, td_v, success_rate)
@@ -450,10 +495,11 @@ class MixingBoard:
             cached=reply.cached,
         )
         self.weights = new
+        previous_target, self.target = self.target, guarded.copy()
         self.memory.append(it)
         del self.memory[: max(0, len(self.memory) - max(cfg.memory_size, 1) * 10)]  # bounded
         if cfg.rollback and self.rollback.arm(previous):
-            self._armed_for = it
+            self._armed_for, self._armed_target = it, previous_target
         return it
 
     def _vector(self, it: Intervention, update: int, rolled_back: bool) -> dict[str, Any]:
@@ -472,6 +518,54 @@ class MixingBoard:
             "budget_k": self.K,
         }
 
+    # ---- checkpoints ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resumed run needs to go on as a straight one (a deep copy): the weights
+        in force and the EMA's target, lambda_t and its schedule, the trigger's windows, eta and
+        cooldown, the rollback's memory and what it is armed for, the episodic memory, the
+        aliases and a scheduled shift, the counters, and the bridge's replies not applied yet
+        (and queries still in flight). The backend's own state (caches) is its
+        ``state_dict``: the commander driver saves it once, for both query kinds."""
+        armed = None
+        if self._armed_for is not None:
+            armed = next((i for i, it in enumerate(self.memory) if it is self._armed_for), None)
+        return copy.deepcopy({
+            "weights": self.weights, "target": self.target, "armed_target": self._armed_target,
+            "armed_for": armed, "armed_intervention": self._armed_for if armed is None else None,
+            "memory": self.memory, "counters": self.counters, "aliases": self.aliases,
+            "shift": self._shift, "lambda_value": self.lambda_value, "last_prompt": self.last_prompt,
+            "trigger": _fields(self.trigger, _TRIGGER_STATE),
+            "rollback": _fields(self.rollback, _ROLLBACK_STATE),
+            "lambda_schedule": _fields(self.lam, _LAMBDA_STATE),
+            "weight_queries": self.bridge.state_dict() if self.bridge is not None else None,
+        })  # fmt: skip
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict` into a board built with the same world and config."""
+        state = copy.deepcopy(dict(state))
+        weights = np.asarray(state["weights"], np.float64)
+        if weights.shape != self.weights.shape:
+            raise ValueError(
+                f"Mixing Board checkpoint: {weights.size} weights for {self.weights.size} targets"
+            )
+        self.weights = weights
+        self.target, self._armed_target = state["target"], state["armed_target"]
+        self.memory = list(state["memory"])
+        i = state["armed_for"]
+        self._armed_for = self.memory[i] if i is not None else state["armed_intervention"]
+        self.counters.update(state["counters"])
+        for target, display in state["aliases"].items():
+            if self.aliases.get(target) != display:
+                self.set_alias(target, display)
+        self._shift = state["shift"]
+        self.lambda_value, self.last_prompt = state["lambda_value"], state["last_prompt"]
+        for obj, key in ((self.trigger, "trigger"), (self.rollback, "rollback"),
+                         (self.lam, "lambda_schedule")):  # fmt: skip
+            for name, value in state[key].items():
+                setattr(obj, name, value)
+        if self.bridge is not None and state["weight_queries"] is not None:
+            self.bridge.load_state_dict(state["weight_queries"])
+
     # ---- lifecycle --------------------------------------------------------------------------
     def close(self) -> None:
         """Stop the bridge's thread."""
@@ -483,3 +577,15 @@ class MixingBoard:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+# what of the trigger, the rollback and the lambda schedule changes as a run goes (their
+# settings come from the config, which a resumed run has too)
+_TRIGGER_STATE = ("rho", "per_subtask", "var", "eta", "cooldown_left", "updates", "fires",
+                  "last_z", "last_gate")  # fmt: skip
+_ROLLBACK_STATE = ("history", "pre_mean", "restore", "post", "last_drop")
+_LAMBDA_STATE = ("steps", "started_at", "value")
+
+
+def _fields(obj: Any, names: Sequence[str]) -> dict[str, Any]:
+    return {name: getattr(obj, name) for name in names}
