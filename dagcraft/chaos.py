@@ -251,6 +251,9 @@ def chaos(minutes: float = 2.0, seed: int = 0, *, config: str = "configs/hrl_ora
         "kills_total": sum(len(d["killed"]) for d in done),
         **redone,
         "restarts_logged": text.count("restarting it"),
+        # restarted before its first checkpoint: training started over and its stats file
+        # with it, so updates_lost cannot count what those incarnations did
+        "learner_restarts_from_scratch": text.count("it starts over"),
         "segments": len(segments),
         "segments_recovered": killed_segments,
         "recording_gaps_noted": outages,

@@ -300,7 +300,12 @@ class TrainConfig:
     log_every: int = 10
     """Print a one-line summary every this many updates."""
     checkpoint_every: int = 50
-    """Save a checkpoint every this many updates (0: only at the end)."""
+    """Save a checkpoint every this many updates (0: only at the end, and no timed ones)."""
+    checkpoint_every_s: float | None = 30.0
+    """Also save once this many seconds passed since the last checkpoint, so a learner that
+    crashes loses at most about this much work whatever its update rate (null: by updates
+    only). Measured: under `dagcraft bench chaos` on a loaded 2-core machine the learner was
+    killed every ~40 s, before its 50th update each time, and resumed never."""
     run_dir: str | None = None
     """Where checkpoints and logs go; null: runs/<name>."""
     stop_at_goal_rate: float | None = None

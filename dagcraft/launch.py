@@ -210,8 +210,11 @@ def _restarted(m: Member, cfg: ServiceConfig) -> Member:
     one (same policy version line; the sims fetch the current weights it republishes), the
     others start as they did (a monitor opens the next MCAP segment by itself)."""
     ckpt = cfg.directory / CHECKPOINT
-    if m.name == "learner" and "--resume" not in m.args and ckpt.exists():
-        return dataclasses.replace(m, args=[*m.args, "--resume"])
+    if m.name == "learner" and "--resume" not in m.args:
+        if ckpt.exists():
+            return dataclasses.replace(m, args=[*m.args, "--resume"])
+        log.warning("learner: no checkpoint yet in %s: it starts over (the updates so far are "
+                    "lost; checkpoint_every / checkpoint_every_s bound this)", cfg.directory)  # fmt: skip
     return m
 
 

@@ -279,3 +279,16 @@ def test_the_end_of_run_summary_says_where_things_are(runs, tmp_path):
     assert summary_lines(None, trainer.spec, tmp_path, "x") == [
         "Run x: no update was made (see the log above)."
     ]
+
+
+def test_timed_checkpoints_bound_the_work_a_crash_loses(tmp_path):
+    """checkpoint_every_s saves before the update count says so (a learner killed every 40 s
+    would otherwise never reach its 50th update); null: by the count only."""
+    from dagcraft.train import build_trainer
+
+    for every_s, saved in ((1e-6, True), (None, False)):
+        cfg = small("hrl_oracle", tmp_path / str(every_s))
+        cfg.checkpoint_every, cfg.checkpoint_every_s = 50, every_s
+        tr = build_trainer(cfg)
+        tr.step()
+        assert tr.checkpoint_path.exists() is saved, every_s

@@ -62,6 +62,7 @@ class LearnerDriver:
         }
         self.cond = threading.Condition()
         self._last = time.perf_counter()
+        self._saved_at = time.monotonic()  # (the start counts: the first timed save is later)
         self._stats_file = None
         self._board = None
         self.tensorboard = tensorboard
@@ -188,7 +189,9 @@ class LearnerDriver:
         self.counters["updates"] = self.counters.get("updates", 0) + 1
         if stats["update"] % self.cfg.log_every == 0:
             log.info("%s | lag %d", summary_line(stats, self.spec), lag)
-        if self.cfg.checkpoint_every and stats["update"] % self.cfg.checkpoint_every == 0:
+        every, every_s = self.cfg.checkpoint_every, self.cfg.checkpoint_every_s
+        if every and (stats["update"] % every == 0
+                      or (every_s and time.monotonic() - self._saved_at >= every_s)):  # fmt: skip
             self.save()
         return stats
 
@@ -207,6 +210,7 @@ class LearnerDriver:
         tmp = self.checkpoint_path.with_suffix(".tmp")
         torch.save(state, tmp)
         os.replace(tmp, self.checkpoint_path)  # a crash never leaves half a checkpoint
+        self._saved_at = time.monotonic()
         return self.checkpoint_path
 
     def load(self) -> dict:
