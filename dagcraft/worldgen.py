@@ -140,7 +140,7 @@ VOCABULARIES: dict[str, Vocabulary] = {
         goals=("orrery", "monolith", "aurora", "zenith"),
         crossings=("skybridge", "zipline", "gondola"),
         traps=("curio", "bangle", "totem", "gewgaw"),
-        verbs=("HARVEST", "FORGE", "RAISE", "SEIZE", "POLISH"),
+        verbs=("HARVEST", "TEMPER", "RAISE", "SEIZE", "POLISH"),
         foe=("Sentinel", "VANQUISH"),
     ),
 }

@@ -16,6 +16,7 @@ log = logging.getLogger("dagcraft.finetune")
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``finetune`` command (and its subcommands) to a ``dagcraft`` subparsers object."""
     from dagcraft.finetune.dataset import DAG_CHECKS, DatasetConfig
+    from dagcraft.finetune.multiworld import KINDS, THESIS_MODES, WorldsConfig
 
     p = subparsers.add_parser("finetune", help="the commander's LoRA/QLoRA fine-tuning (6.9)")
     p.set_defaults(handler=run)
@@ -28,6 +29,21 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--n", type=int, default=1200, help="examples before split/duplication")
     q.add_argument("--dag-check", choices=DAG_CHECKS,
                    default=DatasetConfig.dag_check, help="the replies' reasoning style (docs/finetune.md)")  # fmt: skip
+    w = q.add_argument_group("across worlds (docs/finetune.md, Across worlds)")
+    w.add_argument("--generate", type=int, default=None, metavar="N",
+                   help="N generated training worlds (train vocabulary); held-out ones too")  # fmt: skip
+    w.add_argument("--worlds", type=Path, default=None, metavar="DIR",
+                   help="a folder of world files used as training worlds")  # fmt: skip
+    w.add_argument("--heldout", type=int, default=WorldsConfig.heldout, metavar="M",
+                   help="generated held-out worlds (heldout vocabulary and seeds)")  # fmt: skip
+    w.add_argument("--heldout-worlds", type=Path, default=None, metavar="DIR",
+                   help="a folder of world files used as held-out worlds")  # fmt: skip
+    w.add_argument("--thesis", choices=THESIS_MODES, default=WorldsConfig.thesis,
+                   help="the thesis world: held out (default), a training world, or left out")  # fmt: skip
+    w.add_argument("--states-per-world", type=int, default=WorldsConfig.states_per_world,
+                   help="states per world and query kind (a phase-stratified sample above it)")  # fmt: skip
+    w.add_argument("--kinds", default=",".join(KINDS),
+                   help="query kinds: options (HRL), weights (the Mixing Board)")  # fmt: skip
 
     q = fsub.add_parser("train", help="LoRA/QLoRA SFT with TRL from a preset YAML")
     q.add_argument("--config", required=True,
@@ -42,6 +58,18 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="base model (default: the adapter's; smollm2, tiny or a path)")  # fmt: skip
     q.add_argument("--data", type=Path, default=None,
                    help="dataset folder with val.jsonl (default: the adapter's)")  # fmt: skip
+    q.add_argument("--worlds", type=Path, default=None, metavar="DIR",
+                   help="score the examples of every world file in DIR (both query kinds)")  # fmt: skip
+    q.add_argument("--per-world", type=int, default=None, metavar="N",
+                   help="N examples per world, seeded and stratified by kind and phase")  # fmt: skip
+    q.add_argument("--seed", type=int, default=0, help="seed of the worlds' examples and samples")
+    q.add_argument("--json", action="store_true",
+                   help="print one JSON object last: exact match overall and per world")  # fmt: skip
+    q.add_argument("--text-tokens", type=int, default=None,
+                   help="constrained free-text budget per reasoning key (default 160; across "
+                        "worlds 320)")  # fmt: skip
+    q.add_argument("--max-new-tokens", type=int, default=None,
+                   help="greedy reply budget (default 320 for assignments, 256 for weights)")  # fmt: skip
     q.add_argument("--limit", type=int, default=None, help="first N validation examples")
     q.add_argument("--per-phase", type=int, default=None,
                    help="first K validation examples of each phase (a CPU-sized subset)")  # fmt: skip
@@ -49,7 +77,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="reuse the base model's scores from an earlier eval JSON (same examples)")  # fmt: skip
     q.add_argument("--modes", default="constrained,greedy",
                    help="comma list of decoding modes: constrained, greedy, feasible "
-                        "(constrained to the DAG's options, the commander's constrain: feasible)")  # fmt: skip
+                        "(constrained to the DAG's options, the commander's constrain: feasible), "
+                        "scripted (the labellers' own replies: no model)")  # fmt: skip
     q.add_argument("--no-base", action="store_true", help="skip the base model")
     q.add_argument("--out", type=Path, default=None, help="JSON report (default: beside adapter)")
     q.add_argument("--threads", type=int, default=None, help="torch threads")
@@ -67,6 +96,8 @@ def run(args: argparse.Namespace) -> int:
     if args.finetune == "dataset":
         from dagcraft.finetune.dataset import DatasetConfig, make_dataset
 
+        if args.generate is not None or args.worlds is not None:
+            return _world_dataset(args)
         report = make_dataset(
             args.world, args.out, DatasetConfig(n=args.n, seed=args.seed, dag_check=args.dag_check)
         )
@@ -91,16 +122,23 @@ def run(args: argparse.Namespace) -> int:
     if args.finetune == "eval":
         from dagcraft.finetune.evaluate import evaluate, print_table
 
-        if args.adapter is None and args.base is None:
-            log.error("eval: give --adapter, --base, or both")
+        modes = tuple(m.strip() for m in args.modes.split(",") if m.strip())
+        scripted_only = set(modes) == {"scripted"}
+        if args.adapter is None and args.base is None and args.worlds is None and not scripted_only:
+            log.error("eval: give --adapter, --base, or both (or --worlds)")
             return 2
         report = evaluate(
             adapter=args.adapter, base=args.base, data=args.data, limit=args.limit,
-            modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
-            include_base=not args.no_base, out=args.out, threads=args.threads,
-            per_phase=args.per_phase, base_report=args.base_report,
+            modes=modes, include_base=not args.no_base, out=args.out, threads=args.threads,
+            per_phase=args.per_phase, base_report=args.base_report, worlds=args.worlds,
+            per_world=args.per_world, seed=args.seed, text_tokens=args.text_tokens,
+            max_new_tokens=args.max_new_tokens,
         )  # fmt: skip
         print_table(report)
+        if args.json:
+            from dagcraft.finetune.evaluate import json_summary
+
+            print(json.dumps(json_summary(report)))
         return 0
 
     if args.finetune == "export":
@@ -111,6 +149,29 @@ def run(args: argparse.Namespace) -> int:
         )
         return 0
     raise AssertionError(args.finetune)
+
+
+def _world_dataset(args: argparse.Namespace) -> int:
+    from dagcraft.finetune.multiworld import WorldsConfig, make_world_dataset
+
+    cfg = WorldsConfig(
+        generate=args.generate or 0, heldout=args.heldout,
+        worlds=str(args.worlds) if args.worlds else None,
+        heldout_worlds=str(args.heldout_worlds) if args.heldout_worlds else None,
+        thesis=args.thesis, states_per_world=args.states_per_world,
+        kinds=[k.strip() for k in args.kinds.split(",") if k.strip()], seed=args.seed,
+        dag_check=args.dag_check,
+    )  # fmt: skip
+    try:
+        report = make_world_dataset(args.out, cfg)
+    except ValueError as exc:  # a bad setting or a leaking split: say so, no traceback
+        log.error("dataset: %s", exc)
+        return 2
+    print(json.dumps({k: v for k, v in report.items() if k != "worlds"}, indent=2))
+    log.info("wrote %s/train.jsonl (%d, %d worlds), val.jsonl (%d, %d held-out worlds) in %.1f s",
+             args.out, report["train"]["examples"], report["split"]["train_worlds"],
+             report["val"]["examples"], report["split"]["heldout_worlds"], report["build_s"])  # fmt: skip
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,6 +10,7 @@ from importlib import resources
 from pathlib import Path
 
 from dagcraft.finetune.dataset import DAG_CHECKS
+from dagcraft.finetune.multiworld import KINDS, THESIS_MODES
 from dagcraft.yamlpos import ConfigError, Located, build_dataclass, load_file, load_text
 
 TINY = "tiny"
@@ -39,6 +40,23 @@ class FinetuneConfig:
     """Seed of the dataset, when it is built here."""
     dataset_dag_check: str = "named"
     """The replies' reasoning style (``DatasetConfig.dag_check``), when the dataset is built here."""
+    dataset_generate: int | None = None
+    """Across worlds (``finetune/multiworld.py``): this many generated training worlds; with
+    ``dataset_worlds`` or this set the dataset built here is the one across worlds."""
+    dataset_worlds: str | None = None
+    """Across worlds: a folder of training worlds (``suite``: the embedded suite; the thesis
+    world in it is held out unless ``dataset_thesis`` says otherwise)."""
+    dataset_heldout: int = 4
+    """Across worlds: generated held-out worlds (the ``heldout`` vocabulary and seeds)."""
+    dataset_heldout_worlds: str | None = None
+    """Across worlds: a folder of extra held-out worlds."""
+    dataset_thesis: str = "heldout"
+    """Across worlds: the thesis world is ``heldout`` (the general preset), ``train`` or
+    ``none``."""
+    dataset_states_per_world: int = 32
+    """Across worlds: states per world and query kind (a phase-stratified sample above it)."""
+    dataset_kinds: list[str] = field(default_factory=lambda: ["options", "weights"])
+    """Across worlds: the query kinds (``options`` for HRL, ``weights`` for the Mixing Board)."""
     output_dir: str | None = None
     """Where the adapter, logs and TensorBoard events go; null: runs/finetune/<name>."""
 
@@ -127,6 +145,23 @@ class FinetuneConfig:
     """torch.set_num_threads (null: torch's default)."""
 
     @property
+    def across_worlds(self) -> bool:
+        """Whether the dataset built here is the one across worlds."""
+        return bool(self.dataset_generate) or self.dataset_worlds is not None
+
+    def worlds_config(self):
+        """The ``WorldsConfig`` of the dataset across worlds built here."""
+        from dagcraft.finetune.multiworld import WorldsConfig
+
+        return WorldsConfig(
+            generate=self.dataset_generate or 0, heldout=self.dataset_heldout,
+            worlds=self.dataset_worlds, heldout_worlds=self.dataset_heldout_worlds,
+            thesis=self.dataset_thesis, states_per_world=self.dataset_states_per_world,
+            kinds=list(self.dataset_kinds), seed=self.dataset_seed,
+            dag_check=self.dataset_dag_check,
+        )  # fmt: skip
+
+    @property
     def out_dir(self) -> Path:
         return Path(self.output_dir or Path("runs") / "finetune" / self.name)
 
@@ -136,6 +171,23 @@ class FinetuneConfig:
             (self.trainer in TRAINERS, "trainer", f"must be one of {', '.join(TRAINERS)}"),
             (self.max_grad_norm > 0, "max_grad_norm", "must be > 0"),
             (self.dataset_n >= 10, "dataset_n", "must be >= 10"),
+            (
+                self.dataset_generate is None or self.dataset_generate >= 0,
+                "dataset_generate",
+                "must be >= 0",
+            ),
+            (self.dataset_heldout >= 0, "dataset_heldout", "must be >= 0"),
+            (
+                self.dataset_thesis in THESIS_MODES,
+                "dataset_thesis",
+                f"must be one of {', '.join(THESIS_MODES)}",
+            ),
+            (self.dataset_states_per_world >= 1, "dataset_states_per_world", "must be >= 1"),
+            (
+                bool(self.dataset_kinds) and set(self.dataset_kinds) <= set(KINDS),
+                "dataset_kinds",
+                f"must name some of {', '.join(KINDS)}",
+            ),
             (
                 self.dataset_dag_check in DAG_CHECKS,
                 "dataset_dag_check",

@@ -117,8 +117,8 @@ class Example:
     def to_json(self) -> dict:
         d = asdict(self)
         msgs = d.pop("messages")
-        d.pop("meta")
-        return {"messages": msgs, "meta": d}
+        extra = d.pop("meta")  # what a caller adds (the world and its kind, across worlds)
+        return {"messages": msgs, "meta": {**extra, **d} if extra else d}
 
 
 # ---- states and phases ---------------------------------------------------------------------------

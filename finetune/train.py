@@ -143,9 +143,18 @@ def dataset_dir(cfg: FinetuneConfig) -> Path:
                 )
         return d
     d = cfg.out_dir / "data"
-    want = DatasetConfig(n=cfg.dataset_n, seed=cfg.dataset_seed, dag_check=cfg.dataset_dag_check)
     stats = d / "stats.json"
     have = json.loads(stats.read_text(encoding="utf-8")).get("config") if stats.exists() else None
+    if cfg.across_worlds:  # the dataset across worlds (finetune/multiworld.py)
+        from dagcraft.finetune.multiworld import make_world_dataset
+
+        wcfg = cfg.worlds_config()
+        if not (d / "train.jsonl").exists() or have != {"worlds_config": asdict(wcfg)}:
+            if have is not None:
+                log.info("rebuilding %s: its dataset settings differ from the config's", d)
+            make_world_dataset(d, wcfg)
+        return d
+    want = DatasetConfig(n=cfg.dataset_n, seed=cfg.dataset_seed, dag_check=cfg.dataset_dag_check)
     if not (d / "train.jsonl").exists() or have != asdict(want):
         if have is not None:
             log.info("rebuilding %s: its dataset settings differ from the config's", d)

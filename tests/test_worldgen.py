@@ -4,6 +4,7 @@ parameters ask for; bad parameters are errors that name the parameter."""
 from __future__ import annotations
 
 import itertools
+import re
 
 import numpy as np
 import pytest
@@ -84,6 +85,14 @@ def test_the_vocabularies_share_no_name():
     every_train = set().union(*(a for a, _ in words.values()))
     every_held = set().union(*(b for _, b in words.values()))
     assert every_train.isdisjoint(every_held)
+
+    def lower_words(names):  # as a prompt shows them: a station "Forge", an option FORGE_X
+        return {w for n in names for w in re.findall(r"[a-z0-9]+", n.lower())}
+
+    fields += ("foe",)
+    assert lower_words(set().union(*(getattr(train, f) for f in fields))).isdisjoint(
+        lower_words(set().union(*(getattr(held, f) for f in fields)))
+    )
     _, a = world(seed=1, vocab="train", traps=2, enemy="static")
     _, b = world(seed=1, vocab="heldout", traps=2, enemy="static")
 

@@ -458,8 +458,7 @@ class LLMBackend(Backend):
                 rec.error = "backend error: the circuit breaker is open"
                 self._record(rec)
                 raise BackendError("the backend's circuit breaker is open")
-            keys = _WEIGHT_KEY.findall(prompt)
-            fmt = ReplyFormat((("reasoning", TEXT, ()), *((k, NUMBER, ()) for k in keys)))
+            fmt = weights_format(prompt)
             self.counters["queries"] += 1
             self.counters["weight_queries"] += 1
             t0 = time.perf_counter()
@@ -685,6 +684,13 @@ def make_client(kind: str, s: CommanderConfig) -> ChatClient:
 # ---- the Mixing Board's weight query -------------------------------------------------------------
 
 _WEIGHT_KEY = re.compile(r'^\s*"(w_[^"]+)":\s*<float', re.M)
+
+
+def weights_format(prompt: str) -> ReplyFormat:
+    """The weights reply of a situation report: a reasoning string, then one number per
+    ``w_<display>`` key the report lists (read from the report itself, so aliases apply)."""
+    keys = _WEIGHT_KEY.findall(prompt)
+    return ReplyFormat((("reasoning", TEXT, ()), *((k, NUMBER, ()) for k in keys)))
 
 
 # ---- from a config ---------------------------------------------------------------------------
