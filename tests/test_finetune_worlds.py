@@ -428,3 +428,22 @@ def test_a_config_across_worlds_builds_its_dataset(tmp_path):
         json.loads((d / "stats.json").read_text())["config"]["worlds_config"]["states_per_world"]
         == 4
     )
+
+
+def test_the_frontier_policy_is_a_selectable_scripted_backend(tmp_path):
+    """commander.scripted_policy: frontier gives the labeller as the Mixing Board's commander;
+    a bad value names the key."""
+    from dagcraft.config import ConfigError, load_config
+    from dagcraft.services.commander.core import ScriptedWeights, make_backend
+    from dagcraft.services.commander.mixing.policy import FrontierWeights
+    from dagcraft.world import load_world
+
+    cfg = load_config("configs/mixing_scripted.yaml")
+    spec = load_world(cfg.world)
+    assert type(make_backend("scripted", spec, cfg)) is ScriptedWeights
+    cfg.commander.scripted_policy = "frontier"
+    assert isinstance(make_backend("scripted", spec, cfg), FrontierWeights)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("mode: mixing\ncommander: {backend: scripted, scripted_policy: nope}\n")
+    with pytest.raises(ConfigError, match="scripted_policy"):
+        load_config(bad)

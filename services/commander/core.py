@@ -312,6 +312,10 @@ def make_backend(name: str, spec: WorldSpec, cfg=None) -> Backend:
     if name == "random":
         return RandomFeasibleBackend(spec, seed=cfg.seed + 7 if cfg is not None else 0)
     if name == "scripted":
+        if cfg is not None and cfg.commander.scripted_policy == "frontier":
+            from dagcraft.services.commander.mixing.policy import FrontierWeights
+
+            return FrontierWeights(spec)
         return ScriptedWeights(spec)
     if name in ("hf", "ollama", "openai"):
         from dagcraft.config import TrainConfig
