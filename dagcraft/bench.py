@@ -189,12 +189,12 @@ def update_profile(trainer, rollouts: list, gemm_seconds: float = 2.0) -> dict[s
 
 def bench_train(
     cfg, *, max_steps: int, eval_episodes: int = 1000, goal_rate: float = 0.9,
-    overlap: bool = True, profile: bool = True,
+    overlap: bool = False, profile: bool = True,
 ) -> dict[str, Any]:  # fmt: skip
     """Train in process until ``goal_rate`` of the last ``stats_window`` (1,000) finished
     episodes got the goal, or ``max_steps``; then freeze the policy and run ``eval_episodes``
     fresh episodes (one per env) to confirm it. ``overlap``: the next rollout is collected
-    during each update (as ``dagcraft train`` does by default). ``profile``: also the learner
+    during each update (``dagcraft train --overlap``). ``profile``: also the learner
     alone and the sim alone on the run's last rollouts, their FLOPs and the matmul peak
     (:func:`update_profile`), all from this one run."""
     import collections

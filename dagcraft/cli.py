@@ -196,9 +196,10 @@ def _train_args(p: argparse.ArgumentParser) -> None:
                         "`dagcraft up --deterministic`'s update for update (slower)")  # fmt: skip
     p.add_argument("--record", action="store_true",
                    help="record every message to RUN_DIR/segment-NNN.mcap, as `dagcraft up` does")  # fmt: skip
-    p.add_argument("--no-overlap", action="store_true",
-                   help="collect and update strictly in turn (by default the next rollout is "
-                        "collected during the update, policy lag 1, as the services run)")  # fmt: skip
+    p.add_argument("--overlap", action="store_true",
+                   help="collect the next rollout during the update (policy lag 1, a core "
+                        "each, as the services run); measured slower than in turn on a 2-core "
+                        "host where the update dominates (docs/benchmarks.md)")  # fmt: skip
     _tensorboard_arg(p)
 
 
@@ -218,7 +219,7 @@ def _train(args: argparse.Namespace) -> int:
     try:
         trainer = train(cfg, resume=args.resume, progress=not args.no_progress,
                         tensorboard=args.tensorboard, deterministic=args.deterministic,
-                        sinks=sinks, overlap=not args.no_overlap)  # fmt: skip
+                        sinks=sinks, overlap=args.overlap)  # fmt: skip
     finally:
         for sink in sinks:
             sink.close()
@@ -434,8 +435,8 @@ def _bench_train_args(p: argparse.ArgumentParser) -> None:
                    help="services: in-process vs OS processes over Zenoh, side by side")  # fmt: skip
     p.add_argument("--sim-workers", type=int, default=1)
     p.add_argument("--run-dir", type=Path, default=None)
-    p.add_argument("--no-overlap", action="store_true",
-                   help="in process: collect and update in turn (the loop before overlap)")  # fmt: skip
+    p.add_argument("--overlap", action="store_true",
+                   help="in process: collect the next rollout during the update (policy lag 1)")  # fmt: skip
     p.add_argument("--no-profile", action="store_true",
                    help="skip the learner-alone / sim-alone / FLOP / matmul-peak profile")  # fmt: skip
     _json_arg(p)
@@ -456,7 +457,7 @@ def _bench_train(args: argparse.Namespace) -> int:
         run_dir = Path(base.run_dir or f"runs/bench_{base.name}") / f"seed{seed}"
         cfg = dataclasses.replace(base, seed=seed, run_dir=str(run_dir))
         runs.append(bench_train(cfg, max_steps=args.max_steps, eval_episodes=args.eval_episodes,
-                                overlap=not args.no_overlap, profile=not args.no_profile))  # fmt: skip
+                                overlap=args.overlap, profile=not args.no_profile))  # fmt: skip
         log.info("seed %d: %s", seed, {k: runs[-1].get(k) for k in
                  ("steps_to_goal90", "goal_eval_rate", "wall_s", "env_steps_per_s")})  # fmt: skip
     _print(

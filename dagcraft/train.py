@@ -47,8 +47,9 @@ class Trainer:
     commander_driver: CommanderDriver
     overlap: bool = False
     """Collect rollout k+1 (in a thread, with the policy in hand) while the learner updates on
-    rollout k: policy lag 1, as the services run, each role on its own core. Off: strictly in
-    turn (a run that is a function of its seed; ``--deterministic`` implies it)."""
+    rollout k: policy lag 1, as the services run, each role on its own core. Off (the default:
+    measured faster on a 2-core host where the update dominates, docs/benchmarks.md): strictly
+    in turn, a run that is a function of its seed; ``--deterministic`` implies it."""
     _collecting: threading.Thread | None = dataclasses.field(default=None, repr=False)
     _collect_error: list = dataclasses.field(default_factory=list, repr=False)
 
