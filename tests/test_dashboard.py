@@ -6,6 +6,7 @@ recording (``dagcraft dashboard FILE.mcap``). The page in a real browser: test_d
 from __future__ import annotations
 
 import io
+import itertools
 import threading
 import time
 from pathlib import Path
@@ -231,3 +232,24 @@ def test_serve_recording_until_stopped(spec, tmp_path: Path, monkeypatch) -> Non
         stop.set()
         th.join(10)
     assert not th.is_alive()
+
+
+def test_the_update_history_stays_bounded_over_a_long_run() -> None:
+    """An hour is ~8,500 updates: the dashboard keeps evenly spaced rows (at most 2x the points
+    it draws), the first and the latest among them, and counts them all."""
+    from dagcraft.services.monitor.dashboard import DashboardState
+
+    state = DashboardState(load_world(), run_id="r", max_points=50)
+    key = topics.STATS.key("r")
+    for u in range(1, 8555):
+        msg = pb.TrainingStats(update=u, env_steps=u * 16384)
+        state.ingest(key, "dagcraft.v1.TrainingStats", msg.SerializeToString())
+    kept = state.updates.kept
+    assert len(kept) <= 100 and len(state.updates) == 8554
+    steps = [r["env_steps"] for r in state.updates.rows()]
+    assert steps[0] == 16384 and steps[-1] == 8554 * 16384  # the first and the latest
+    gaps = {b - a for a, b in itertools.pairwise(steps[:-1])}
+    assert len(gaps) == 1  # evenly spaced (the latest aside)
+    snap = state.snapshot()
+    assert snap["n_updates"] == 8554 and len(snap["updates"]["env_steps"]) <= 50 + 1
+    assert snap["updates"]["env_steps"][-1] == 8554 * 16384

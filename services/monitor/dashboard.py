@@ -57,6 +57,36 @@ _STATES = {v.number: v.name.removeprefix("STATE_").lower()
            for v in pb.Heartbeat.State.DESCRIPTOR.values}  # fmt: skip
 
 
+class _History:
+    """A run's per-update rows in bounded memory: every ``stride``-th row is kept, and when
+    more than ``max_rows`` are kept every other one is dropped and the stride doubles (so the
+    kept rows stay evenly spaced over the whole run); the latest row is always at hand. An
+    hour's soak kept all 8,554 rows (+28 MiB/h in the monitor); the page draws 1,500 points."""
+
+    def __init__(self, max_rows: int):
+        self.max_rows, self.stride, self.total = max_rows, 1, 0
+        self.kept: list[dict[str, Any]] = []
+        self.latest: dict[str, Any] | None = None
+
+    def append(self, row: dict[str, Any]) -> None:
+        if self.total % self.stride == 0:
+            self.kept.append(row)
+            if len(self.kept) > self.max_rows:
+                self.kept = self.kept[::2]
+                self.stride *= 2
+        self.total += 1
+        self.latest = row
+
+    def rows(self) -> list[dict[str, Any]]:
+        """The kept rows, then the latest if it was not kept."""
+        if self.latest is not None and (not self.kept or self.kept[-1] is not self.latest):
+            return [*self.kept, self.latest]
+        return list(self.kept)
+
+    def __len__(self) -> int:
+        return self.total
+
+
 def _thin(values: list, max_points: int) -> list:
     """At most ``max_points`` evenly spaced entries, the last one always kept."""
     if len(values) <= max_points:
@@ -84,8 +114,8 @@ class DashboardState:
         self._lock = threading.Lock()
         self._render_lock = threading.Lock()
         self._renderer: Any = None  # the Renderer of self.spec
-        self.updates: list[dict[str, Any]] = []
-        self.weights: list[dict[str, Any]] = []
+        self.updates = _History(2 * max_points)
+        self.weights = _History(2 * max_points)
         self.decisions: collections.deque[dict[str, Any]] = collections.deque(maxlen=log_size)
         self.decisions_total = 0
         self.options: dict[int, list[int]] = {}  # env id -> option id per agent (-1: none)
@@ -204,8 +234,8 @@ class DashboardState:
         """Everything the page draws, as plain JSON-able data (long series thinned)."""
         with self._lock:
             spec = self.spec
-            rows = _thin(self.updates, self.max_points)
-            weights = _thin(self.weights, self.max_points)
+            rows = _thin(self.updates.rows(), self.max_points)
+            weights = _thin(self.weights.rows(), self.max_points)
             series: dict[str, Any] = {name: [r[name] for r in rows] for name in _STAT_FIELDS}
             series["completion"] = {s.name: [r["completion"].get(s.name) for r in rows]
                                     for s in spec.subtasks}  # fmt: skip
