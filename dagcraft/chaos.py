@@ -20,7 +20,6 @@ docs/reliability.md records them.
 from __future__ import annotations
 
 import argparse
-import collections
 import json
 import os
 import random
@@ -34,15 +33,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from dagcraft import topics
 from dagcraft.bus import free_port
 from dagcraft.launch import terminate
-from dagcraft.proto import pb
-from dagcraft.services.monitor.recorder import decode, info, read_messages, recover
+from dagcraft.services.monitor.recorder import info
+from dagcraft.soak import count as count_messages
 
 _UP_PID = re.compile(r"dagcraft\.launch: (\S+) is up \(pid (\d+)\)")
 _RESUMED = re.compile(r"resumed at update (\d+) \(policy version \d+, (\d+) env steps\)")
-RELIABLE = [t for t in topics.TOPICS if t.reliable and t.name not in ("control", "heartbeat")]
 MODULE_OF = {"monitor": "dagcraft.services.monitor.service",
              "commander": "dagcraft.services.commander.service",
              "learner": "dagcraft.services.learner.service",
@@ -109,41 +106,6 @@ def schedule(seed: int, minutes: float, every_s: float,
             return out
         k = 2 if rng.random() < 1 / 3 and len(victims) > 1 else 1
         out.append((round(t, 2), sorted(rng.sample(victims, k))))
-
-
-def count_messages(run_dir: Path) -> dict[str, dict[str, int]]:
-    """Per reliable topic: published (each incarnation's last heartbeat counter, summed) vs
-    recorded. A SIGKILLed process's last heartbeat is up to ``heartbeat_s`` old, so what it
-    published after it shows as ``extra``; what was in flight when it died, or published while
-    no router was up, as ``lost``."""
-    recorded: collections.Counter = collections.Counter()
-    last_hb: dict[tuple[str, int], pb.Heartbeat] = {}
-    for seg in sorted(run_dir.glob("segment-*.mcap")):
-        if not info(seg)["indexed"]:  # its monitor was killed: what it flushed is read
-            fixed = run_dir / "recovered" / seg.name
-            fixed.parent.mkdir(exist_ok=True)
-            recover(seg, fixed)
-            seg = fixed
-        for r in read_messages(seg):
-            topic = topics.topic_of(r.key)
-            if topic is None:
-                continue
-            msg = decode(r)
-            if topic.name == "heartbeat":
-                last_hb[(msg.service, msg.pid)] = msg
-            elif topic.reliable:
-                recorded[(msg.header.sender, topic.name)] += 1
-    published: collections.Counter = collections.Counter()
-    for (service, _pid), hb in last_hb.items():
-        for t in RELIABLE:
-            published[(service, t.name)] += hb.counters.get(f"published_{t.name}", 0)
-    out = {}
-    for key in sorted(set(published) | set(recorded)):
-        sent, got = published[key], recorded[key]
-        if sent or got:
-            out[f"{key[0]}/{key[1]}"] = {"published": sent, "recorded": got,
-                                         "lost": max(0, sent - got), "extra": max(0, got - sent)}  # fmt: skip
-    return out
 
 
 def work_redone(stats_file: Path, log_text: str) -> dict[str, int]:

@@ -35,7 +35,7 @@ from dagcraft import topics
 from dagcraft.launch import terminate
 from dagcraft.proto import pb
 from dagcraft.service import rss_kib
-from dagcraft.services.monitor.recorder import decode, read_messages
+from dagcraft.services.monitor.recorder import decode, info, read_messages, recover
 
 _UP_PID = re.compile(r"dagcraft\.launch: (\S+) is up \(pid (\d+)\)")
 RELIABLE = [t for t in topics.TOPICS if t.reliable and t.name not in ("control", "heartbeat")]
@@ -74,30 +74,39 @@ def run_stack(minutes: float, config: str, run_dir: Path, sample_s: float = 5.0,
 
 
 def count(run_dir: Path) -> dict[str, dict[str, int]]:
-    """Published (last heartbeat counters of each sender) vs recorded, per reliable topic."""
+    """Per reliable topic: published (each process incarnation's last heartbeat counter, summed;
+    one incarnation per service in a soak, several after restarts in `bench chaos`) vs
+    recorded (a segment whose monitor was killed is recovered first). A SIGKILLed process's
+    last heartbeat is up to ``heartbeat_s`` old, so what it published after it shows as
+    ``extra``; what was in flight when it died, or published while no router was up, as
+    ``lost``."""
     recorded: collections.Counter = collections.Counter()
-    last_hb: dict[str, pb.Heartbeat] = {}
+    last_hb: dict[tuple[str, int], pb.Heartbeat] = {}
     for seg in sorted(run_dir.glob("segment-*.mcap")):
+        if not info(seg)["indexed"]:  # its monitor was killed: what it flushed is read
+            fixed = run_dir / "recovered" / seg.name
+            fixed.parent.mkdir(exist_ok=True)
+            recover(seg, fixed)
+            seg = fixed
         for r in read_messages(seg):
             topic = topics.topic_of(r.key)
             if topic is None:
                 continue
             msg = decode(r)
             if topic.name == "heartbeat":
-                last_hb[msg.service] = msg
+                last_hb[(msg.service, msg.pid)] = msg
             elif topic.reliable:
                 recorded[(msg.header.sender, topic.name)] += 1
-    out = {}
-    for service, hb in sorted(last_hb.items()):
+    published: collections.Counter = collections.Counter()
+    for (service, _pid), hb in last_hb.items():
         for t in RELIABLE:
-            sent = hb.counters.get(f"published_{t.name}", 0)
-            got = recorded.get((service, t.name), 0)
-            if sent or got:
-                # lost: published and never recorded; extra: recorded beyond the counter (the
-                # counter snapshot lagged), which is no loss
-                out[f"{service}/{t.name}"] = {"published": sent, "recorded": got,
-                                              "lost": max(0, sent - got),
-                                              "extra": max(0, got - sent)}  # fmt: skip
+            published[(service, t.name)] += hb.counters.get(f"published_{t.name}", 0)
+    out = {}
+    for key in sorted(set(published) | set(recorded)):
+        sent, got = published[key], recorded[key]
+        if sent or got:
+            out[f"{key[0]}/{key[1]}"] = {"published": sent, "recorded": got,
+                                         "lost": max(0, sent - got), "extra": max(0, got - sent)}  # fmt: skip
     return out
 
 

@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import subprocess
-import sys
 import threading
 import time
 
@@ -143,26 +141,6 @@ def test_waiting_for_crosses_the_codec() -> None:
 # ---- real Zenoh: a router process killed and started again ---------------------------------
 
 
-class _Router:
-    """`dagcraft router` as a process on a fixed loopback port (so it can come back there)."""
-
-    def __init__(self, port: int):
-        self.endpoint = f"tcp/127.0.0.1:{port}"
-        self.proc: subprocess.Popen | None = None
-
-    def start(self) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "dagcraft.cli", "router", "--listen", self.endpoint],
-            stdout=subprocess.PIPE, text=True,
-        )  # fmt: skip
-        assert "listening" in self.proc.stdout.readline()
-
-    def kill(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-
-
 def _wait(pred, timeout_s: float) -> bool:
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
@@ -174,13 +152,14 @@ def _wait(pred, timeout_s: float) -> bool:
 
 def test_an_outage_is_a_noted_gap_and_a_router_that_stays_away_ends_the_service(tmp_path):
     from dagcraft.bus import Bus, free_port
+    from dagcraft.chaos import RouterProcess
     from dagcraft.codec import header
     from dagcraft.proto import pb
     from dagcraft.service import ROUTER_GONE, Service, ServiceConfig, run_service
     from dagcraft.services.monitor.recorder import info, read_messages
     from services.monitor.service import MonitorService
 
-    router = _Router(free_port())
+    router = RouterProcess(free_port())  # the chaos benchmark's: killed, started again
     router.start()
     cfg = ServiceConfig(connect=router.endpoint, run_id="outage", run_dir=str(tmp_path),
                         heartbeat_s=0.2, metrics_port=-1, dashboard_port=-1,
@@ -252,4 +231,5 @@ def test_an_outage_is_a_noted_gap_and_a_router_that_stays_away_ends_the_service(
     time.sleep(0.8)
     router.kill()
     th.join(15.0)
+    router.stop()
     assert done.get("rc") == ROUTER_GONE
