@@ -201,13 +201,15 @@ class HRLConfig:
 class ShiftConfig:
     at_update: int | None = None
     """Semantic shift (thesis 7.4.3): at this update rename targets in the commander's prompt
-    space only; null: no shift."""
+    space only; null: no shift. Mixing runs: the board's prompts (and replies) from then on;
+    HRL runs: every option-assignment prompt from the stats of this update on."""
     aliases: dict = field(default_factory=dict)
     """target name -> new display name, e.g. {workbench: Furnace} or {workbench: Zylorg}."""
     query: bool = False
     """Also ask the commander once at ``at_update`` with the renamed report, whatever the
     critic trigger says. Off by default (the thesis renames only); a converged run keeps the
-    trigger shut, so without it an LLM may never see the new names (docs/results.md)."""
+    trigger shut, so without it an LLM may never see the new names (docs/results.md). Mixing
+    only: an HRL commander is asked at every inventory change, renamed prompts included."""
 
 
 @dataclass

@@ -4,7 +4,7 @@ transport and their own driver; ``dagcraft train`` with the local transport and 
 
     sim        <- POLICY, ASSIGNMENT (its worker), WEIGHTS (Mixing runs)
     learner    <- ROLLOUT (every worker), WEIGHTS (Mixing runs, for TensorBoard)
-    commander  <- INVENTORY (HRL runs), STATS (Mixing runs)
+    commander  <- INVENTORY (HRL runs), STATS (Mixing runs; HRL runs with a semantic shift)
 """
 
 from __future__ import annotations
@@ -26,5 +26,5 @@ def connect(transport, *, sims=(), learner=None, commander=None) -> None:
     if commander is not None:
         if commander.commander is not None:
             transport.subscribe(topics.INVENTORY, commander.on_report)
-        if commander.board is not None:
+        if commander.wants_stats:
             transport.subscribe(topics.STATS, commander.on_stats)

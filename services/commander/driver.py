@@ -67,10 +67,38 @@ class CommanderDriver:
                 )
             except ValueError as exc:
                 raise ConfigError(f"config: shift: {exc}") from None
+        self._hrl_shift: tuple[int, dict[str, str]] | None = None
+        if self.commander is not None and cfg.shift.at_update is not None and cfg.shift.aliases:
+            self._hrl_shift = (int(cfg.shift.at_update), self._checked_aliases(cfg.shift.aliases))
         fast = self.backend is None or self.backend.fast
         self.inline = fast if inline is None else inline
         self.reports: queue.Queue[Report] = queue.Queue(maxsize=max_queued)
         self._lock = threading.Lock()  # one answer at a time (an inline backend on bus threads)
+
+    def _checked_aliases(self, aliases: dict) -> dict[str, str]:
+        """The HRL shift's aliases, checked now (unknown target, empty or taken display name:
+        ConfigError), not hundreds of updates in."""
+        taken = {d.lower(): t for t, d in self.spec.display_names.items()}
+        out: dict[str, str] = {}
+        for target, display in aliases.items():
+            if target not in self.spec.display_names:
+                raise ConfigError(f"config: shift: unknown target '{target}' (targets: "
+                                  f"{', '.join(self.spec.display_names)})")  # fmt: skip
+            if not isinstance(display, str) or not display.strip():
+                raise ConfigError(
+                    f"config: shift: target '{target}' needs a non-empty display name"
+                )
+            other = taken.get(display.strip().lower())
+            if other is not None and other != target and other not in aliases:
+                raise ConfigError(f"config: shift: '{display}' is already {other}'s display name")
+            out[target] = display.strip()
+        return out
+
+    @property
+    def wants_stats(self) -> bool:
+        """Whether this commander reads the learner's STATS: the Mixing Board always, an HRL
+        commander when a semantic shift is scheduled (it is applied at an update)."""
+        return self.board is not None or self._hrl_shift is not None
 
     @property
     def backend_name(self) -> str:
@@ -137,6 +165,7 @@ class CommanderDriver:
         """One PPO update's statistics: the board may intervene; publish the weights in force."""
         board = self.board
         if board is None:
+            self._maybe_shift(int(stats["update"]))
             return
         td_var = float(np.mean(stats["td_error_var"])) if len(stats["td_error_var"]) else 0.0
         out = board.on_update(update=int(stats["update"]), completion=stats["completion"],
@@ -158,6 +187,20 @@ class CommanderDriver:
             self.count("interventions")
             log.info("intervention at update %d: weights %s", stats["update"],
                      [round(float(w), 2) for w in board.weights])  # fmt: skip
+
+    def _maybe_shift(self, update: int) -> None:
+        """HRL semantic shift (thesis 7.4.3 on the Meta-Controller): from ``shift.at_update``
+        on, the commander's prompts show the aliased subtasks under their new names (nothing in
+        the world changes). Applied once; a resumed run has the names from its checkpoint."""
+        shift = self._hrl_shift
+        if shift is None or update < shift[0] or self.backend is None:
+            return
+        if all(self.backend.display_names.get(t) == d for t, d in shift[1].items()):
+            return  # already applied (or restored by a resume)
+        for target, display in shift[1].items():
+            self.set_alias(target, display)
+        self.count("shifts")
+        log.info("semantic shift at update %d: %s", update, shift[1])
 
     # ---- semantic shift by message (Control ALIAS) ----------------------------------------------
     def set_alias(self, target: str, display: str) -> None:
