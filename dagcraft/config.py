@@ -169,7 +169,8 @@ class PPOConfig:
     """Width of the critic's two hidden layers."""
     activation: str = "tanh"
     """Hidden activation: 'tanh' (CleanRL's; reached 90% Gold sooner here, docs/benchmarks.md) or
-    'relu' (the MAPPO reference code's default)."""
+    'relu' (the MAPPO reference code's default); 'tanh_torch': tanh through ``torch.tanh``
+    (the same function, slower on CPU: dagcraft/nets.py ``Tanh``)."""
     bf16: str = "auto"
     """bfloat16 matmuls in the PPO minibatches (autocast; fp32 weights, fp32 log-softmax and losses):
     'on', 'off', or 'auto' = on where the CPU has native bf16 (AVX512-BF16/AMX), ~1.3x faster updates."""
@@ -336,7 +337,8 @@ class TrainConfig:
             (self.num_steps >= 1, "num_steps", "must be >= 1"),
             (self.ppo.num_minibatches >= 1, "ppo.num_minibatches", "must be >= 1"),
             (self.ppo.num_epochs >= 1, "ppo.num_epochs", "must be >= 1"),
-            (self.ppo.activation in ("relu", "tanh"), "ppo.activation", "must be 'relu' or 'tanh'"),
+            (self.ppo.activation in ("relu", "tanh", "tanh_torch"), "ppo.activation",
+             "must be 'relu', 'tanh' or 'tanh_torch'"),
             (self.ppo.bf16 in ("auto", "on", "off"), "ppo.bf16", "must be 'auto', 'on' or 'off'"),
             (self.ppo.kl_guard in KL_GUARDS, "ppo.kl_guard",
              f"must be 'minibatch' or 'epoch_mean', got {self.ppo.kl_guard!r}"),

@@ -16,7 +16,35 @@ def layer(n_in: int, n_out: int, gain: float = float(np.sqrt(2))) -> nn.Linear:
     return lin
 
 
-ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
+class _SigmoidTanh(torch.autograd.Function):
+    """tanh(x) = 2 sigmoid(2x) - 1, the gradient from the output (1 - y^2)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        y = torch.sigmoid(x * 2.0).mul_(2.0).sub_(1.0)
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (y,) = ctx.saved_tensors
+        return torch.ops.aten.tanh_backward(grad, y)
+
+
+class Tanh(nn.Module):
+    """tanh through the sigmoid: on these CPUs torch's vectorised sigmoid is ~6x faster than its
+    tanh (fp32, 8192 x 64: 124 vs 733 us; bf16 153 vs 403), which made tanh a fifth of the PPO
+    update (docs/benchmarks.md, issue 21). Equal to ``torch.tanh`` within 2e-7 (tested), no
+    parameters (a state dict with ``nn.Tanh`` loads)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not torch.is_grad_enabled() or not x.requires_grad:
+            return torch.sigmoid(x * 2.0).mul_(2.0).sub_(1.0)
+        return _SigmoidTanh.apply(x)
+
+
+#: 'tanh' is :class:`Tanh`; 'tanh_torch' the same function as ``nn.Tanh`` (the comparison).
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": Tanh, "tanh_torch": nn.Tanh}
 
 
 def activation(name: str) -> type[nn.Module]:

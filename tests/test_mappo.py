@@ -288,3 +288,33 @@ def test_obs_from_state_rejects_an_unknown_mode():
     sim.reset(seed=0)
     with pytest.raises(ValueError, match="unknown obs mode"):
         obs_from_state(SPEC, sim.state, sim.options, "pixels")
+
+
+def test_the_sigmoid_tanh_is_tanh_in_value_and_gradient():
+    """dagcraft.nets.Tanh (2 sigmoid(2x) - 1, faster on CPU) against torch.tanh: values and
+    gradients over a wide range, in and out of autograd; gradcheck in float64."""
+    from dagcraft.nets import Tanh
+
+    x = torch.linspace(-30, 30, 200_001, requires_grad=True)
+    y = Tanh()(x)
+    y.sum().backward()
+    ours = x.grad.clone()
+    x.grad = None
+    torch.tanh(x).sum().backward()
+    assert (y - torch.tanh(x)).abs().max().item() < 5e-7
+    assert (ours - x.grad).abs().max().item() < 1e-6
+    with torch.no_grad():
+        assert (Tanh()(x) - torch.tanh(x)).abs().max().item() < 5e-7
+    x64 = torch.randn(6, 5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(Tanh(), (x64,))
+
+
+def test_tanh_torch_is_the_same_network_as_tanh():
+    """The two tanh implementations give the same actor output (state dicts interchange)."""
+    from dagcraft.nets import Actor
+
+    a = Actor(25, 5, 64, "tanh")
+    b = Actor(25, 5, 64, "tanh_torch")
+    b.load_state_dict(a.state_dict())
+    obs = torch.randn(512, 25)
+    assert torch.allclose(a(obs), b(obs), atol=1e-5)

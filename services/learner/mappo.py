@@ -113,6 +113,7 @@ class MAPPOLearner:
         b_ret = torch.from_numpy(ret.reshape(-1, a)[real])
         b_val = torch.from_numpy(values[:-1].reshape(-1, a)[real])
         b_crit = crit_in[:-1].reshape(t_len * n, -1)[torch.from_numpy(real)]
+        batch = (b_obs, b_act, b_logp, b_adv, b_ret, b_val, b_crit)
         size = b_obs.shape[0]
         mb_size = minibatch_size(size, cfg.num_minibatches)
 
@@ -124,11 +125,15 @@ class MAPPOLearner:
             epoch_kls = []
             for lo in range(0, size - mb_size + 1, mb_size):
                 mb = perm[lo : lo + mb_size]
+                # index_select, not t[mb]: ~4x faster gathers of rows on CPU (docs/benchmarks.md)
+                m_obs, m_act, m_logp, m_adv, m_ret, m_val, m_crit = (
+                    t.index_select(0, mb) for t in batch
+                )
                 with self._autocast(self.bf16):
-                    logits = self.actor.net(b_obs[mb])
+                    logits = self.actor.net(m_obs)
                 logp_all = torch.log_softmax(logits.float(), dim=-1)  # (m, A, 5)
-                new_logp = logp_all.gather(-1, b_act[mb].unsqueeze(-1)).squeeze(-1)
-                logratio = new_logp - b_logp[mb]
+                new_logp = logp_all.gather(-1, m_act.unsqueeze(-1)).squeeze(-1)
+                logratio = new_logp - m_logp
                 ratio = logratio.exp()
                 with torch.no_grad():
                     epoch_kls.append(self._approx_kl(ratio, logratio))
@@ -136,7 +141,7 @@ class MAPPOLearner:
                 if per_minibatch and epoch_kls[-1] > cfg.target_kl:
                     early_stop = True  # Listing 5: this minibatch's step is not taken
                     break
-                mb_adv = b_adv[mb]
+                mb_adv = m_adv
                 if cfg.norm_adv:
                     mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
                 pg_l = torch.max(
@@ -144,12 +149,12 @@ class MAPPOLearner:
                 ).mean()
                 ent = -(logp_all.exp() * logp_all).sum(-1).mean()
                 with self._autocast(self.bf16):
-                    v = self.critic(b_crit[mb]).float()
+                    v = self.critic(m_crit).float()
                 if cfg.clip_vloss:
-                    v_clip = b_val[mb] + (v - b_val[mb]).clamp(-cfg.clip_eps, cfg.clip_eps)
-                    v_l = 0.5 * torch.max((v - b_ret[mb]) ** 2, (v_clip - b_ret[mb]) ** 2).mean()
+                    v_clip = m_val + (v - m_val).clamp(-cfg.clip_eps, cfg.clip_eps)
+                    v_l = 0.5 * torch.max((v - m_ret) ** 2, (v_clip - m_ret) ** 2).mean()
                 else:
-                    v_l = 0.5 * ((v - b_ret[mb]) ** 2).mean()
+                    v_l = 0.5 * ((v - m_ret) ** 2).mean()
                 loss = pg_l - cfg.ent_coef * ent + cfg.vf_coef * v_l
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
