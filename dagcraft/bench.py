@@ -237,8 +237,13 @@ def bench_train(
     }
     if trainer.commander is not None:
         out["commander_states_asked"] = trainer.commander.counters["states"]
-        if trainer.commander.backend.counters:  # an LLM: calls, cache hits, fallbacks
-            out["llm"] = dict(trainer.commander.backend.counters)
+    backend = trainer.commander_driver.backend
+    if backend is not None and backend.counters:  # an LLM: calls, cache hits, fallbacks
+        out["llm"] = dict(backend.counters)
+        out.update(query_cost(out["llm"], out["env_steps"]))
+    if trainer.board is not None:
+        out["board"] = dict(trainer.board.counters)
+        out["interventions"] = intervention_effects(trainer.board, hist, trainer.spec)
     if profile and last:
         out.update(update_profile(trainer, list(last)))
         out["overlap_efficiency"] = round(out["env_steps_per_s"] / min(
@@ -254,6 +259,50 @@ def bench_train(
         if new in out:
             out[old] = out[new]
     out["machine"] = machine()
+    return out
+
+
+def query_cost(llm: dict, env_steps: int) -> dict[str, Any]:
+    """An LLM commander's cost per run: backend calls per 1M env steps, and the share of its
+    answers that came from the prompt cache; ``decided_by_model``: the share of decisions its
+    own replies made (not a fallback)."""
+    calls, hits = int(llm.get("queries", 0)), int(llm.get("cache_hits", 0))
+    decisions, fallbacks = int(llm.get("decisions", 0)), int(llm.get("fallbacks", 0))
+    return {
+        "llm_calls_per_1m_steps": round(calls / max(env_steps, 1) * 1e6, 2),
+        "llm_cache_hit_rate": round(hits / (calls + hits), 4) if calls + hits else None,
+        "llm_fallback_rate": round(fallbacks / decisions, 4) if decisions else None,
+    }
+
+
+def intervention_effects(board, hist: list[dict], spec: WorldSpec, after: int = 5) -> list:
+    """Each Mixing Board intervention (Table 10 / Figure 20): when, why, the weights before and
+    after, and the completion rates, goal rate and mean episode return at its update and
+    ``after`` updates later (or at the run's last update)."""
+    by_update = {int(h["update"]): h for h in hist}
+    names = [t.name for t in spec.targets]
+    goal = spec.goal_subtasks[0] if spec.goal_subtasks else None
+
+    def at(u: int) -> dict[str, Any] | None:
+        h = by_update.get(u) or (hist[-1] if hist and u > int(hist[-1]["update"]) else None)
+        if h is None:
+            return None
+        return {"update": int(h["update"]), "env_steps": int(h["env_steps"]),
+                "completion": {k: round(float(v), 3) for k, v in h["completion"].items()},
+                "goal_rate": round(float(h["goal_success_rate"]), 3),
+                "mean_return": round(float(h["mean_episode_return"]), 3),
+                "goal": goal}  # fmt: skip
+
+    out = []
+    for it in board.memory:
+        out.append({
+            "id": it.id, "update": it.update, "trigger": it.trigger, "stage": it.stage,
+            "cached": bool(it.cached), "reasoning": it.reasoning[:200],
+            "weights_before": dict(zip(names, np.round(it.previous, 3).tolist(), strict=True)),
+            "weights_after": dict(zip(names, np.round(it.weights, 3).tolist(), strict=True)),
+            "target": dict(zip(names, np.round(it.guarded, 3).tolist(), strict=True)),
+            "before": at(it.update), "after": at(it.update + after),
+        })  # fmt: skip
     return out
 
 
@@ -304,6 +353,10 @@ def bench_suite(cfg, worlds: list, *, max_steps: int, eval_episodes: int = 200,
                    "steps_to_goal90": r["steps_to_goal90"], "goal_eval_rate": r.get("goal_eval_rate"),
                    "env_steps": r["env_steps"], "wall_s": r["wall_s"],
                    "env_steps_per_s": r["env_steps_per_s"]}  # fmt: skip
+            for key in ("llm", "llm_calls_per_1m_steps", "llm_cache_hit_rate",
+                        "llm_fallback_rate", "board", "interventions"):  # fmt: skip
+                if key in r:
+                    row[key] = r[key]
             log.info("%s seed %d: first goal %s, 90%% goal %s, fresh-episode goal %s, %.0f s",
                      spec.name, seed, row["steps_to_first_goal"], row["steps_to_goal90"],
                      row["goal_eval_rate"], row["wall_s"])  # fmt: skip

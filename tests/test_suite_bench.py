@@ -32,3 +32,46 @@ def test_a_suite_run_reports_every_world_and_draws_a_figure(tmp_path):
     text = report.read_text()
     assert "trio" in text and "**0/2**" in text and "![suite](suite.png)" in text
     assert (tmp_path / "report" / "suite.png").stat().st_size > 1000
+
+
+def test_query_cost_counts_calls_per_million_steps_cache_hits_and_fallbacks():
+    from dagcraft.bench import query_cost
+
+    out = query_cost({"queries": 30, "cache_hits": 90, "decisions": 200, "fallbacks": 2}, 3_000_000)
+    assert out == {"llm_calls_per_1m_steps": 10.0, "llm_cache_hit_rate": 0.75,
+                   "llm_fallback_rate": 0.01}  # fmt: skip
+    assert query_cost({}, 0)["llm_cache_hit_rate"] is None
+
+
+def test_intervention_effects_read_the_history_around_each_intervention():
+    """Before = the intervention's update, after = 5 updates later (the run's last update when
+    the run ended sooner); the weights before, applied and targeted, by target name."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from dagcraft.bench import intervention_effects
+    from dagcraft.services.commander.mixing.report import Intervention
+    from dagcraft.world import load_world
+
+    spec = load_world()
+    n = len(spec.targets)
+    flat, peak = np.full(n, 1.0), np.eye(n)[0] * n
+    its = [Intervention(id=i + 1, update=u, trigger="plateau", stage="plateau", reasoning="r",
+                        raw_logits=flat, clipped_logits=flat, softmax=peak, guarded=peak,
+                        weights=0.8 * flat + 0.2 * peak, previous=flat,
+                        td_mean_before=0.0, td_var_before=0.0)
+           for i, u in enumerate((3, 9))]  # fmt: skip
+    names = [s.name for s in spec.subtasks]
+    hist = [{"update": u, "env_steps": 1000 * u, "goal_success_rate": u / 100,
+             "mean_episode_return": float(u), "completion": dict.fromkeys(names, u / 10)}
+            for u in range(1, 11)]  # fmt: skip
+    out = intervention_effects(SimpleNamespace(memory=its), hist, spec)
+    assert [o["id"] for o in out] == [1, 2]
+    first, second = out
+    assert first["before"]["update"] == 3 and first["after"]["update"] == 8
+    assert first["after"]["mean_return"] == 8.0 and first["before"]["goal_rate"] == 0.03
+    assert second["after"]["update"] == 10  # the run ended at update 10
+    target0 = spec.targets[0].name
+    assert first["target"][target0] == n and first["weights_before"][target0] == 1.0
+    assert abs(first["weights_after"][target0] - (0.8 + 0.2 * n)) < 1e-3
