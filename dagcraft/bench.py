@@ -268,10 +268,12 @@ def query_cost(llm: dict, env_steps: int) -> dict[str, Any]:
     own replies made (not a fallback)."""
     calls, hits = int(llm.get("queries", 0)), int(llm.get("cache_hits", 0))
     decisions, fallbacks = int(llm.get("decisions", 0)), int(llm.get("fallbacks", 0))
+    own, agree = int(llm.get("model_decisions", 0)), int(llm.get("oracle_agree", 0))
     return {
         "llm_calls_per_1m_steps": round(calls / max(env_steps, 1) * 1e6, 2),
         "llm_cache_hit_rate": round(hits / (calls + hits), 4) if calls + hits else None,
         "llm_fallback_rate": round(fallbacks / decisions, 4) if decisions else None,
+        "llm_oracle_agreement": round(agree / own, 4) if own else None,
     }
 
 
@@ -354,7 +356,8 @@ def bench_suite(cfg, worlds: list, *, max_steps: int, eval_episodes: int = 200,
                    "env_steps": r["env_steps"], "wall_s": r["wall_s"],
                    "env_steps_per_s": r["env_steps_per_s"]}  # fmt: skip
             for key in ("llm", "llm_calls_per_1m_steps", "llm_cache_hit_rate",
-                        "llm_fallback_rate", "board", "interventions"):  # fmt: skip
+                        "llm_fallback_rate", "llm_oracle_agreement", "board",
+                        "interventions"):  # fmt: skip
                 if key in r:
                     row[key] = r[key]
             log.info("%s seed %d: first goal %s, 90%% goal %s, fresh-episode goal %s, %.0f s",

@@ -359,3 +359,18 @@ def test_training_goes_on_while_the_backend_flaps(tmp_path):
     assert c["backend_errors"] == 6 and c["fallbacks"] >= 6
     assert backend.breaker.opens >= 2  # opened by each outage
     assert backend.breaker.state == "closed" and len(calls) > 8  # and closed once it answered
+
+
+def test_the_model_s_own_decisions_are_scored_against_the_oracle():
+    """model_decisions / oracle_agree: a reply equal to the oracle's plan agrees, a feasible
+    other one does not, a fallback is not the model's decision at all."""
+    plan = [SPEC.options[o].name for o in oracle_plan(SPEC, WOOD_STONE)]
+    other = ("IDLE", "IDLE")
+    assert tuple(plan) != other
+    client = ScriptedClient([reply(*plan), reply(*other), "garbage", "garbage"])
+    backend = LLMBackend(SPEC, client, LLMSettings(cache_size=0))
+    sources = [backend.decide([state(triggers=(Trigger.SUCCESS, Trigger.SUCCESS))])[0].source
+               for _ in range(3)]  # fmt: skip
+    assert sources[-1] == Source.FALLBACK and Source.FALLBACK not in sources[:2]
+    assert backend.counters["model_decisions"] == 2
+    assert backend.counters["oracle_agree"] == 1

@@ -37,9 +37,11 @@ def test_a_suite_run_reports_every_world_and_draws_a_figure(tmp_path):
 def test_query_cost_counts_calls_per_million_steps_cache_hits_and_fallbacks():
     from dagcraft.bench import query_cost
 
-    out = query_cost({"queries": 30, "cache_hits": 90, "decisions": 200, "fallbacks": 2}, 3_000_000)
+    llm = {"queries": 30, "cache_hits": 90, "decisions": 200, "fallbacks": 2,
+           "model_decisions": 198, "oracle_agree": 99}  # fmt: skip
+    out = query_cost(llm, 3_000_000)
     assert out == {"llm_calls_per_1m_steps": 10.0, "llm_cache_hit_rate": 0.75,
-                   "llm_fallback_rate": 0.01}  # fmt: skip
+                   "llm_fallback_rate": 0.01, "llm_oracle_agreement": 0.5}  # fmt: skip
     assert query_cost({}, 0)["llm_cache_hit_rate"] is None
 
 

@@ -281,14 +281,24 @@ class LLMBackend(Backend):
         self.records: deque[QueryRecord] = deque(maxlen=10_000)
         self.counters = dict.fromkeys(
             ("decisions", "queries", "cache_hits", "parse_failures", "repairs", "repaired",
-             "fallbacks", "backend_errors", "breaker_open_skips", "weight_queries"), 0,
+             "fallbacks", "backend_errors", "breaker_open_skips", "weight_queries",
+             "model_decisions", "oracle_agree"), 0,
         )  # fmt: skip
         self._lock = threading.Lock()
 
     # ---- option assignments (HRL) -------------------------------------------------------------
     def decide(self, states: list[State]) -> list[Decision]:
         with self._lock:
-            return [self._decide_one(s) for s in states]
+            return [self._scored(s, self._decide_one(s)) for s in states]
+
+    def _scored(self, st: State, dec: Decision | None) -> Decision | None:
+        """Count a decision the model's own reply made (not a fallback) and whether it equals
+        the oracle's plan for the state (the label of the fine-tuning data): the in-loop
+        counterpart of ``finetune eval``'s exact match."""
+        if dec is not None and dec.source != Source.FALLBACK:
+            self.counters["model_decisions"] += 1
+            self.counters["oracle_agree"] += tuple(dec.options) == oracle_plan(self.spec, st.bits)
+        return dec
 
     def peek(self, st: State) -> Decision | None:
         """The decision for ``st`` if the cache holds it (no query), else None (counted as
@@ -300,7 +310,7 @@ class LLMBackend(Backend):
                 return None
             dec = self._cached(st, msgs, key)
             self.counters["decisions"] += dec is not None
-            return dec
+            return self._scored(st, dec)
 
     def _prompt(self, st: State):
         ps = prompts.PromptState(st.bits, tuple(st.options) or self.spec.initial_option_indices,
