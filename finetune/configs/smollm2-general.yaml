@@ -9,9 +9,11 @@
 # The recipe is smollm2-cpu's (cached trainer, LoRA r 16 on the 7 projections of the top 8 of
 # 30 layers, one epoch, lr 1e-3 cosine, bf16 autocast), with longer examples (mean ~975
 # tokens, up to ~1,360: max_length 1536).
-# Wall time, estimated 2026-12-18 from short timings (docs/finetune.md), not run in full yet:
-# ~1 h 25 min on the quiet machine (2 threads); ~3 h while other jobs load the 2 cores (then
-# use torch_threads: 1: two threads on oversubscribed cores are several times slower).
+# Wall time, measured 2026-12-20 on the quiet 2-core machine (2 threads): the cache pass takes
+# ~0.73 s per example and a step (4 examples) ~4.8 s, so all 2,872 examples would take ~1 h 50
+# min (cut off at step ~390 of 718 by a restart: loss 0.06, token accuracy ~96% from step ~160);
+# train_limit 2,000 (the first 2,000 of the shuffled training file, every world represented)
+# takes ~1 h 5 min. While other jobs load the 2 cores use torch_threads: 1.
 name: smollm2-general
 base_model: smollm2
 trainer: cached
@@ -30,7 +32,7 @@ lora_dropout: 0.05
 target_modules: [q_proj, k_proj, v_proj, o_proj, gate_proj, up_proj, down_proj]
 layers_to_transform: [22, 23, 24, 25, 26, 27, 28, 29]
 num_train_epochs: 1
-train_limit: null            # all 2,872 training examples (50 worlds, 1,436 per kind)
+train_limit: 2000            # of 2,872 training examples (50 worlds, 1,436 per kind), shuffled; null: all
 eval_limit: 48               # the trainer's eval loss; `finetune eval` scores the worlds
 per_device_train_batch_size: 1
 gradient_accumulation_steps: 4
