@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import platform
 import time
+from collections.abc import Sequence
 from datetime import UTC, datetime
 from typing import Any
 
@@ -189,14 +190,15 @@ def update_profile(trainer, rollouts: list, gemm_seconds: float = 2.0) -> dict[s
 
 def bench_train(
     cfg, *, max_steps: int, eval_episodes: int = 1000, goal_rate: float = 0.9,
-    overlap: bool = False, profile: bool = True,
+    overlap: bool = False, profile: bool = True, sinks: Sequence = (),
 ) -> dict[str, Any]:  # fmt: skip
     """Train in process until ``goal_rate`` of the last ``stats_window`` (1,000) finished
     episodes got the goal, or ``max_steps``; then freeze the policy and run ``eval_episodes``
     fresh episodes (one per env) to confirm it. ``overlap``: the next rollout is collected
     during each update (``dagcraft train --overlap``). ``profile``: also the learner
     alone and the sim alone on the run's last rollouts, their FLOPs and the matmul peak
-    (:func:`update_profile`), all from this one run."""
+    (:func:`update_profile`), all from this one run. ``sinks`` see every message besides
+    (e.g. a ``RecordingSink``: ``bench train --record``)."""
     import collections
     import copy
     import dataclasses
@@ -210,7 +212,9 @@ def bench_train(
     last: collections.deque = collections.deque(maxlen=4)
     tap = Tap(lambda topic, ro, parts: last.append(copy.deepcopy(ro)), "rollout")
     start = time.perf_counter()
-    trainer = train(cfg, progress=False, overlap=overlap, sinks=[tap] if profile else ())
+    trainer = train(
+        cfg, progress=False, overlap=overlap, sinks=[*([tap] if profile else []), *sinks]
+    )
     wall = time.perf_counter() - start
     tr, hist = trainer.tracker, trainer.history
     goal = trainer.spec.goal_subtasks[0] if trainer.spec.goal_subtasks else None

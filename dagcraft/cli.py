@@ -439,6 +439,9 @@ def _bench_train_args(p: argparse.ArgumentParser) -> None:
                    help="in process: collect the next rollout during the update (policy lag 1)")  # fmt: skip
     p.add_argument("--no-profile", action="store_true",
                    help="skip the learner-alone / sim-alone / FLOP / matmul-peak profile")  # fmt: skip
+    p.add_argument("--record", action="store_true",
+                   help="in process: record the messages (not rollouts, frames, policy weights) to "
+                        "RUN_DIR/seedN/segment-NNN.mcap, for the dashboard and `dagcraft report`")  # fmt: skip
     _json_arg(p)
 
 
@@ -456,8 +459,19 @@ def _bench_train(args: argparse.Namespace) -> int:
     for seed in list(range(args.seeds)) if args.seeds else [base.seed]:
         run_dir = Path(base.run_dir or f"runs/bench_{base.name}") / f"seed{seed}"
         cfg = dataclasses.replace(base, seed=seed, run_dir=str(run_dir))
-        runs.append(bench_train(cfg, max_steps=args.max_steps, eval_episodes=args.eval_episodes,
-                                overlap=args.overlap, profile=not args.no_profile))  # fmt: skip
+        sinks = []
+        if args.record:
+            from dagcraft.transport import RecordingSink
+            from dagcraft.world import load_world
+
+            sinks.append(RecordingSink(load_world(cfg.world), run_dir, cfg.name))  # no rollouts
+        try:
+            runs.append(bench_train(cfg, max_steps=args.max_steps, eval_episodes=args.eval_episodes,
+                                    overlap=args.overlap, profile=not args.no_profile,
+                                    sinks=sinks))  # fmt: skip
+        finally:
+            for sink in sinks:
+                sink.close()
         log.info("seed %d: %s", seed, {k: runs[-1].get(k) for k in
                  ("steps_to_goal90", "goal_eval_rate", "wall_s", "env_steps_per_s")})  # fmt: skip
     _print(

@@ -77,3 +77,39 @@ def test_intervention_effects_read_the_history_around_each_intervention():
     target0 = spec.targets[0].name
     assert first["target"][target0] == n and first["weights_before"][target0] == 1.0
     assert abs(first["weights_after"][target0] - (0.8 + 0.2 * n)) < 1e-3
+
+
+def test_a_recorded_bench_run_shows_its_interventions_on_the_dashboard(tmp_path):
+    """`bench train --record`: the Mixing Board's queries and weights reach the recording, and
+    the dashboard fed that recording shows the same interventions the bench counted."""
+    import dataclasses
+
+    from dagcraft.bench import bench_train
+    from dagcraft.services.monitor.dashboard import DashboardState, feed_recording
+    from dagcraft.transport import RecordingSink
+    from dagcraft.world import load_world
+
+    cfg = load_config(suite_path().parents[1] / "configs" / "mixing_frontier.yaml")
+    cfg.num_envs, cfg.num_steps, cfg.log_every, cfg.ppo.num_epochs = 8, 16, 1000, 1
+    # stage 1, a plateau from the first updates on (nothing completes yet); stage 2, a z-score
+    # threshold every TD variance passes: the board is asked every few updates
+    cfg.mixing = dataclasses.replace(cfg.mixing, min_history=2, plateau_window=1, cooldown=2,
+                                     z_sigma=-100.0)  # fmt: skip
+    cfg.run_dir = str(tmp_path / "run")
+    sink = RecordingSink(load_world(cfg.world), tmp_path / "run", cfg.name)
+    try:
+        out = bench_train(cfg, max_steps=8 * 16 * 8, eval_episodes=0, profile=False, sinks=[sink])
+    finally:
+        sink.close()
+    asked = [i for i in out["interventions"] if not i["cached"]]
+    assert out["board"]["interventions"] >= 1 and asked
+    segments = sorted((tmp_path / "run").glob("*.mcap"))
+    assert segments
+    state = DashboardState(load_world(cfg.world), run_id=cfg.name)
+    for seg in segments:
+        feed_recording(state, seg)
+    snap = state.snapshot()
+    weights_kind = [d for d in snap["decisions"]["entries"] if d["kind"] == "weights"]
+    assert snap["decisions"]["total"] == len(weights_kind) == len(asked) == out["board"]["queries"]
+    assert len(snap["weights"]["update"]) >= out["updates"] - 1
+    assert snap["errors"] == 0
