@@ -10,10 +10,11 @@
 # 30 layers, one epoch, lr 1e-3 cosine, bf16 autocast), with longer examples (mean ~975
 # tokens, up to ~1,360: max_length 1536).
 # Wall time, measured 2026-12-20 on the quiet 2-core machine (2 threads): the cache pass takes
-# ~0.73 s per example and a step (4 examples) ~4.8 s, so all 2,872 examples would take ~1 h 50
-# min (cut off at step ~390 of 718 by a restart: loss 0.06, token accuracy ~96% from step ~160);
-# train_limit 2,000 (the first 2,000 of the shuffled training file, every world represented)
-# takes ~1 h 5 min. While other jobs load the 2 cores use torch_threads: 1.
+# ~0.84 s per example (2,048 in 1,727 s) and a step (4 examples) ~4.7 s, so all 2,872 examples
+# would take ~2 h (a first run on all of them was cut off at step ~390 of 718 by a restart:
+# loss 0.06, token accuracy ~96% from step ~160); train_limit 2,000 (the first 2,000 of the
+# shuffled training file: all 50 worlds, 15-53 examples each, 994 options / 1,006 weights)
+# takes ~1 h 10 min. While other jobs load the 2 cores use torch_threads: 1.
 name: smollm2-general
 base_model: smollm2
 trainer: cached
