@@ -14,7 +14,8 @@
 # would take ~2 h (a first run on all of them was cut off at step ~390 of 718 by a restart:
 # loss 0.06, token accuracy ~96% from step ~160); train_limit 2,000 (the first 2,000 of the
 # shuffled training file: all 50 worlds, 15-53 examples each, 994 options / 1,006 weights)
-# takes ~1 h 10 min. While other jobs load the 2 cores use torch_threads: 1.
+# takes ~1 h 10 min there; on a 2-core AMD EPYC (AVX-512 BF16, no AMX) ~1.7x that (its cache
+# pass alone ran > 49 min). While other jobs load the 2 cores use torch_threads: 1.
 name: smollm2-general
 base_model: smollm2
 trainer: cached
