@@ -25,6 +25,7 @@ ENV PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PATH=/opt/venv/bin:$PATH \
     DAGCRAFT_HEALTH_DIR=/tmp/dagcraft-health \
+    MALLOC_ARENA_MAX=2 \
     MPLCONFIGDIR=/tmp/matplotlib
 
 # A venv works on both bases (python:3.11-slim and Debian's python3 3.11).

@@ -225,9 +225,17 @@ def _wait_exit(proc: subprocess.Popen, timeout_s: float) -> int | None:
         return None
 
 
+#: ``$MALLOC_ARENA_MAX`` of the services ``dagcraft up`` starts, where the environment has none.
+MALLOC_ARENA_MAX = "2"
+
+
 def _spawn(m: Member, token: str) -> subprocess.Popen:
     # the token travels by environment, never on the command line (visible in ps)
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{TOKEN_ENV: token})
+    # at most 2 glibc malloc arenas per service unless the environment says otherwise: the
+    # bus's many threads each got an arena of their own, and the monitor's grew for an hour
+    # (docs/reliability.md, Soak)
+    env.setdefault("MALLOC_ARENA_MAX", MALLOC_ARENA_MAX)
     proc = subprocess.Popen(
         [sys.executable, "-m", m.module, *m.args],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True,

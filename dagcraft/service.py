@@ -58,6 +58,10 @@ class ServiceConfig:
     """Learner: continue from the run directory's checkpoint."""
     heartbeat_s: float = 1.0
     """Seconds between heartbeats."""
+    malloc_trim_s: float = 60.0
+    """Every this many seconds hand the C heap's free pages back to the OS (glibc's
+    ``malloc_trim(0)``, every arena): the bus's threads allocate in malloc arenas of their
+    own, where freed memory otherwise stays resident (docs/reliability.md, Soak). 0: never."""
     router_grace_s: float = 60.0
     """Give up (exit 3, saying why) after this many seconds without a Zenoh router; a router
     that comes back sooner is rejoined by itself. 0: wait for ever."""
@@ -291,11 +295,16 @@ class ServiceContext:
         return self._outage[0] if self._outage is not None else None
 
     def _heartbeat_loop(self) -> None:
+        next_trim = time.monotonic() + self.cfg.malloc_trim_s
         while True:
             self.check_router()
             self.heartbeat()
             if self._memprofile is not None:
                 self._memprofile.maybe_sample(self.queue_depth)
+            if self.cfg.malloc_trim_s > 0 and time.monotonic() >= next_trim:
+                next_trim = time.monotonic() + self.cfg.malloc_trim_s
+                if malloc_trim():
+                    self.count("malloc_trims")
             if self.stop.wait(self.cfg.heartbeat_s):
                 return
 
@@ -427,6 +436,19 @@ def rss_kib(pid: int | str = "self") -> int | None:
     except (OSError, ValueError):
         return None
     return None
+
+
+def malloc_trim() -> bool:
+    """glibc's ``malloc_trim(0)``: return the free pages of every malloc arena to the OS.
+    True if memory was released; False if none was, or where the C library has no such call."""
+    import ctypes
+
+    try:
+        fn = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
+    return bool(fn(0))
 
 
 def mallinfo() -> dict[str, int]:

@@ -3,6 +3,7 @@ standalone Zenoh router from the project's safe config), both on 127.0.0.1 only.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -76,6 +77,52 @@ def test_a_service_writes_its_heartbeat_file_and_says_stopping_at_close(tmp_path
             ctx.close()
         ok, why = health.check(tmp_path, "sim-0", max_age_s=2)
         assert not ok and "stopping" in why
+
+
+def test_a_service_trims_the_c_heap_on_its_schedule(tmp_path: Path, monkeypatch) -> None:
+    from dagcraft import service
+
+    assert isinstance(service.malloc_trim(), bool)  # the real call (glibc) never raises
+    calls: list[float] = []
+    monkeypatch.setattr(service, "malloc_trim", lambda: calls.append(time.monotonic()) or True)
+    with Router() as router:
+        for every_s in (0.1, 0.0):
+            calls.clear()
+            cfg = ServiceConfig(connect=router.endpoint, run_id="trim", heartbeat_s=0.02,
+                                metrics_port=-1, malloc_trim_s=every_s)  # fmt: skip
+            ctx = ServiceContext("monitor", cfg)
+            try:
+                ctx.ready()
+                deadline = time.monotonic() + (5.0 if every_s else 0.5)
+                while len(calls) < 3 and time.monotonic() < deadline:
+                    time.sleep(0.02)
+            finally:
+                ctx.close()
+            if every_s:  # on its schedule (never two within 0.1 s), counted in the heartbeat's
+                assert len(calls) >= 3 and ctx.counters["malloc_trims"] == len(calls)
+                assert min(b - a for a, b in itertools.pairwise(calls)) >= 0.09
+            else:  # 0: never
+                assert calls == [] and "malloc_trims" not in ctx.counters
+
+
+def test_the_launcher_caps_malloc_arenas_unless_the_environment_says(monkeypatch) -> None:
+    from dagcraft import launch
+
+    seen: list[dict] = []
+
+    class _Proc:
+        stdout = iter(())
+
+    monkeypatch.setattr(
+        launch.subprocess, "Popen", lambda *a, env, **k: seen.append(env) or _Proc()
+    )
+    member = launch.Member("sim-0", "dagcraft.services.sim.service", [])
+    monkeypatch.delenv("MALLOC_ARENA_MAX", raising=False)
+    launch._spawn(member, "tok")
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "8")
+    launch._spawn(member, "tok")
+    assert [e["MALLOC_ARENA_MAX"] for e in seen] == [launch.MALLOC_ARENA_MAX, "8"] == ["2", "8"]
+    assert seen[0]["DAGCRAFT_TOKEN"] == "tok"
 
 
 # ---- the router ----------------------------------------------------------------------------
