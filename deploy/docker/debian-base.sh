@@ -10,8 +10,10 @@ IMAGE=${1:-dagcraft-base:bookworm}
 if docker image inspect "$IMAGE" >/dev/null 2>&1 && [ -z "${REBUILD:-}" ]; then
   echo "base image $IMAGE exists (REBUILD=1 to make it again)"; exit 0
 fi
-MIRROR=${DEBIAN_MIRROR:-$(grep -h -m1 -o 'http[^ ]*/debian\b' /etc/apt/sources.list.d/*.sources \
-  /etc/apt/sources.list 2>/dev/null | head -1)}
+# (comments skipped: a deb822 file may name a snapshot there; || true: grep exits 2 where one
+# of the files is missing, e.g. no /etc/apt/sources.list)
+MIRROR=${DEBIAN_MIRROR:-$( (grep -h -v '^[[:space:]]*#' /etc/apt/sources.list.d/*.sources \
+  /etc/apt/sources.list 2>/dev/null || true) | grep -o 'http[^ ]*/debian\b' | head -1 || true)}
 MIRROR=${MIRROR:-http://deb.debian.org/debian}
 ROOT=$(mktemp -d /tmp/dagcraft-base.XXXXXX)
 trap 'rm -rf "$ROOT"' EXIT
