@@ -232,8 +232,8 @@ MALLOC_ARENA_MAX = "2"
 def _spawn(m: Member, token: str) -> subprocess.Popen:
     # the token travels by environment, never on the command line (visible in ps)
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{TOKEN_ENV: token})
-    # at most 2 glibc malloc arenas per service unless the environment says otherwise: the
-    # bus's many threads each got an arena of their own, and the monitor's grew for an hour
+    # at most 2 glibc malloc arenas per service unless the environment says otherwise (glibc
+    # gives threads arenas of their own); measured: a lower RSS level, the same growth
     # (docs/reliability.md, Soak)
     env.setdefault("MALLOC_ARENA_MAX", MALLOC_ARENA_MAX)
     proc = subprocess.Popen(

@@ -61,7 +61,8 @@ class ServiceConfig:
     malloc_trim_s: float = 60.0
     """Every this many seconds hand the C heap's free pages back to the OS (glibc's
     ``malloc_trim(0)``, every arena): the bus's threads allocate in malloc arenas of their
-    own, where freed memory otherwise stays resident (docs/reliability.md, Soak). 0: never."""
+    own, where freed memory otherwise stays resident. Measured with the arena cap of
+    ``dagcraft up``: a lower RSS level, not a flat one (docs/reliability.md, Soak). 0: never."""
     router_grace_s: float = 60.0
     """Give up (exit 3, saying why) after this many seconds without a Zenoh router; a router
     that comes back sooner is rejoined by itself. 0: wait for ever."""
