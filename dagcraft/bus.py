@@ -40,6 +40,9 @@ Every service (sim, learner, commander, monitor, recorder) talks to the others t
   as the topic's type, so publishers must always set the schema (``publish`` does).
 * **Recording / replay**: :meth:`Bus.subscribe_raw` hands ``(key, payload, schema, timestamp_ns)``
   to a recorder without decoding; :meth:`Bus.publish_raw` re-publishes recorded bytes.
+* **Closing** (:meth:`Bus.close`): a bus that published first waits (at most
+  :data:`FLUSH_TIMEOUT_S`) for the router to take in what it sent (:meth:`Bus.flush`, a query
+  that travels behind the puts), since Zenoh drops what is still queued when a session closes.
 * **Metrics**: :meth:`Bus.stats` returns per-key published / received message and byte counts.
 
 A :class:`Bus` is thread-safe: publish from any thread. zenoh-python runs the callbacks of each
@@ -79,7 +82,7 @@ import zenoh
 from google.protobuf.message import Message
 
 from dagcraft.proto import MESSAGE_TYPES
-from dagcraft.topics import Topic, topic_of
+from dagcraft.topics import FLUSH, Topic, topic_of
 
 __all__ = [
     "DEFAULT_HOST",
@@ -113,6 +116,10 @@ DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 #: Environment variable overriding :data:`DEFAULT_MAX_PAYLOAD_BYTES` for every bus of a process
 #: (the launcher's children inherit it), so a deployment can lower the limit without a flag.
 MAX_PAYLOAD_ENV = "DAGCRAFT_MAX_PAYLOAD_BYTES"
+
+# How long Bus.close waits for the router to take in what the bus published (Bus.flush).
+FLUSH_TIMEOUT_S = 2.0
+
 #: Why a received sample may be rejected (the keys of :attr:`Bus.rejected`).
 REJECT_REASONS = (
     "oversized",
@@ -686,6 +693,7 @@ class Bus:
         self._callback_errors_by_key: dict[str, int] = {}
         self._logged: set[tuple[str, str]] = set()
         self._topics: dict[str, Topic | None] = {}
+        self._flushes = 0
         self._session: zenoh.Session = _open(config, f"session ({name})")
 
     # ----------------------------------------------------------------- opening
@@ -1100,6 +1108,33 @@ class Bus:
 
     # ----------------------------------------------------------------- closing
 
+    def flush(self, timeout_s: float = FLUSH_TIMEOUT_S) -> bool:
+        """Wait until the router has taken in everything this bus published (True), or
+        ``timeout_s`` passed / no router is connected (False).
+
+        Zenoh has no flush call, and closing a session drops what still waits in its send queue
+        (measured: a replay of 200 messages closed straight after the last put lost the last 64,
+        1 run in 60). So this sends a query on :data:`~dagcraft.topics.FLUSH`, which nothing
+        answers: the query travels behind the earlier puts on the same link and priority, and
+        the router's final "no replies" comes back only after it has routed them. What the
+        router then forwards to subscribers is its business (it stays up).
+        """
+        if self._closed or not self.routers():
+            return False
+        with self._lock:
+            self._flushes += 1
+            key = f"{FLUSH}/{self._session.zid()}/{self._flushes}"
+        try:
+            replies = self._session.get(key, timeout=float(timeout_s))
+            t_end = time.monotonic() + timeout_s
+            for _ in replies:  # ends when the query is final; nothing replies
+                if time.monotonic() > t_end:
+                    return False
+        except zenoh.ZError as e:  # closing meanwhile
+            logger.debug("flushing %s: %s", self.name, e)
+            return False
+        return True
+
     def close_subscriptions(self) -> None:
         """Undeclare every subscriber (waiting for running callbacks) but keep publishing:
         a service calls this before its final heartbeat, so the counters it reports include
@@ -1110,7 +1145,14 @@ class Bus:
             s.close()
 
     def close(self) -> None:
-        """Undeclare every subscriber and publisher and close the session (idempotent)."""
+        """Flush what this bus published (:meth:`flush`), undeclare every subscriber and
+        publisher and close the session (idempotent)."""
+        with self._lock:
+            if self._closed:
+                return
+            published = bool(self._published)
+        if published:
+            self.flush()
         with self._lock:
             if self._closed:
                 return

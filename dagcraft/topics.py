@@ -79,6 +79,12 @@ TOPICS: tuple[Topic, ...] = (
 )  # fmt: skip
 
 
+# The key a bus queries to flush its link before it closes (Bus.flush): nothing declares a
+# queryable on it, so the router answers "no replies" once it has taken in everything sent
+# before the query. Outside every run's key space.
+FLUSH = ROOT + "/_flush"
+
+
 def everything(run: str) -> str:
     """The key expression of every message of a run (what the recorder subscribes to)."""
     return f"{ROOT}/{_chunk(run, 'run id')}/**"

@@ -336,6 +336,48 @@ def test_closed_bus_refuses_work(router: Router) -> None:
         bus.subscribe(topics.everything(RUN), Collector())
 
 
+def test_close_flushes_what_the_bus_published(router: Router, sub: Bus, monkeypatch) -> None:
+    """Closing a session drops what still waits in its send queue (seen in CI: a replay of 200
+    messages closed straight after the last put lost the last 64), so ``close`` first waits for
+    the router to take everything in (``flush``). A fresh bus publishes a burst and closes at
+    once, ten times: every message arrives. (The loss was 1 run in 60 on this host, so these
+    rounds alone would seldom catch a regression; the spy below checks that close flushes.)"""
+    got = Collector()
+    sub.subscribe(topics.STATS.subscription(RUN), got)
+    key = topics.STATS.key(RUN)
+    for r in range(10):
+        bus = Bus.connect(router.endpoint, name=f"burst-{r}")
+        ready(bus, key)
+        for i in range(200):
+            bus.publish(key, pb.TrainingStats(header=header(i), update=r * 1000 + i))
+        bus.close()
+    assert got.wait(2000), f"{len(got)} of 2000 arrived"
+
+    calls: list[str] = []
+    real = Bus.flush
+    monkeypatch.setattr(Bus, "flush", lambda self, *a, **k: calls.append(self.name) or real(self))
+    quiet = Bus.connect(router.endpoint, name="quiet")
+    quiet.close()  # published nothing: nothing to flush
+    loud = Bus.connect(router.endpoint, name="loud")
+    loud.publish(key, pb.TrainingStats(header=header(0)))
+    assert loud.flush() is True  # the router answered
+    loud.close()
+    assert calls == ["loud", "loud"]
+    assert loud.flush() is False  # closed
+
+
+def test_flush_without_a_router_returns_false_at_once() -> None:
+    r = Router()
+    bus = Bus.connect(r.endpoint, name="orphan")
+    bus.publish(topics.STATS.key(RUN), pb.TrainingStats())
+    r.close()
+    assert wait_for(lambda: bus.routers() == 0, WAIT_S)
+    t0 = time.monotonic()
+    assert bus.flush(timeout_s=3.0) is False
+    bus.close()
+    assert time.monotonic() - t0 < 1.0
+
+
 # --------------------------------------------------------------------------- configs
 
 
