@@ -110,6 +110,11 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 #: Host of every endpoint unless a caller names another one.
+# Zenoh's own (Rust) log stays off unless $RUST_LOG asks for it (``RUST_LOG=zenoh=warn``: a
+# closed link, a defragmentation error ...); it then goes to the process's stdout, which
+# ``dagcraft up`` puts in the run's log.
+zenoh.try_init_log_from_env()
+
 DEFAULT_HOST = "127.0.0.1"
 #: Largest payload a subscriber accepts (and a publisher sends) unless configured otherwise.
 DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
