@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import itertools
 import json
 import os
 import platform
@@ -74,33 +73,21 @@ def run_stack(minutes: float, config: str, run_dir: Path, sample_s: float = 5.0,
     return {"text": "".join(lines), "rss": dict(rss), "crashed": crashed, "pids": pids}
 
 
-def _segments(run_dir: Path) -> list[Path]:
-    """The run's segments, a segment whose monitor was killed recovered first."""
-    out = []
+def count(run_dir: Path) -> dict[str, dict[str, int]]:
+    """Per reliable topic: published (each process incarnation's last heartbeat counter, summed;
+    one incarnation per service in a soak, several after restarts in `bench chaos`) vs
+    recorded (a segment whose monitor was killed is recovered first). A SIGKILLed process's
+    last heartbeat is up to ``heartbeat_s`` old, so what it published after it shows as
+    ``extra``; what was in flight when it died, or published while no router was up, as
+    ``lost``."""
+    recorded: collections.Counter = collections.Counter()
+    last_hb: dict[tuple[str, int], pb.Heartbeat] = {}
     for seg in sorted(run_dir.glob("segment-*.mcap")):
         if not info(seg)["indexed"]:  # its monitor was killed: what it flushed is read
             fixed = run_dir / "recovered" / seg.name
             fixed.parent.mkdir(exist_ok=True)
             recover(seg, fixed)
             seg = fixed
-        out.append(seg)
-    return out
-
-
-def count(run_dir: Path, gaps: dict[str, Any] | None = None) -> dict[str, dict[str, int]]:
-    """Per reliable topic: published (each process incarnation's last heartbeat counter, summed;
-    one incarnation per service in a soak, several after restarts in `bench chaos`) vs
-    recorded (a segment whose monitor was killed is recovered first). A SIGKILLed process's
-    last heartbeat is up to ``heartbeat_s`` old, so what it published after it shows as
-    ``extra``; what was in flight when it died, or published while no router was up, as
-    ``lost``.
-
-    ``gaps``, when given, is filled with :func:`seq_gaps` of the same recording: where in the
-    run the missing messages were."""
-    recorded: collections.Counter = collections.Counter()
-    last_hb: dict[tuple[str, int], pb.Heartbeat] = {}
-    seqs: dict[str, list[tuple[int, int, str]]] = collections.defaultdict(list)
-    for seg in _segments(run_dir):
         for r in read_messages(seg):
             topic = topics.topic_of(r.key)
             if topic is None:
@@ -108,13 +95,8 @@ def count(run_dir: Path, gaps: dict[str, Any] | None = None) -> dict[str, dict[s
             msg = decode(r)
             if topic.name == "heartbeat":
                 last_hb[(msg.service, msg.pid)] = msg
-                continue
-            if topic.reliable:
+            elif topic.reliable:
                 recorded[(msg.header.sender, topic.name)] += 1
-            if gaps is not None and msg.header.seq:
-                seqs[msg.header.sender].append((msg.header.seq, r.log_time_ns, topic.name))
-    if gaps is not None:
-        gaps.update(seq_gaps(seqs))
     published: collections.Counter = collections.Counter()
     for (service, _pid), hb in last_hb.items():
         for t in RELIABLE:
@@ -125,31 +107,6 @@ def count(run_dir: Path, gaps: dict[str, Any] | None = None) -> dict[str, dict[s
         if sent or got:
             out[f"{key[0]}/{key[1]}"] = {"published": sent, "recorded": got,
                                          "lost": max(0, sent - got), "extra": max(0, got - sent)}  # fmt: skip
-    return out
-
-
-def seq_gaps(seqs: dict[str, list[tuple[int, int, str]]], limit: int = 20) -> dict[str, Any]:
-    """Where messages are missing: every message a process publishes carries the next number of
-    one per-process counter (``Header.seq``), so a number missing between two recorded ones is
-    a message that was not recorded (a lost reliable one, or a dropped best-effort frame: the
-    topics on either side say which could be meant). Per sender: the number of gaps, the
-    messages missing in them, and the first ``limit`` gaps as ``{"after", "before",
-    "missing", "at_s"}`` (the topics recorded either side; when the one after the gap came,
-    in seconds since the sender's first recorded message). A restarted process starts its counter again; its numbers repeat
-    rather than leave gaps, so this is for runs without restarts (the soak)."""
-    out: dict[str, Any] = {}
-    for sender, items in sorted(seqs.items()):
-        items.sort()
-        t0 = min(t for _, t, _ in items)
-        found, n_gaps, missing = [], 0, 0
-        for (a, _, ta), (b, tb_ns, tb) in itertools.pairwise(items):
-            if b - a > 1:
-                n_gaps += 1
-                missing += b - a - 1
-                if len(found) < limit:
-                    found.append({"after": ta, "before": tb, "missing": b - a - 1,
-                                  "at_s": round((tb_ns - t0) / 1e9, 1)})  # fmt: skip
-        out[sender] = {"gaps": n_gaps, "missing": missing, "first": found}
     return out
 
 
@@ -200,8 +157,7 @@ def soak(minutes: float = 3.0, config: str = "configs/hrl_oracle.yaml", sample_s
     with tempfile.TemporaryDirectory(prefix="dagcraft-soak-") as tmp:
         run_dir = Path(tmp) / "run"
         r = run_stack(minutes, config, run_dir, sample_s)
-        gaps: dict[str, Any] = {}
-        counts = count(run_dir, gaps)
+        counts = count(run_dir)
         segments = len(list(run_dir.glob("segment-*.mcap")))
     if log_file:
         Path(log_file).write_text(r["text"])
@@ -217,7 +173,6 @@ def soak(minutes: float = 3.0, config: str = "configs/hrl_oracle.yaml", sample_s
         "messages": counts,
         "published_total": sum(c["published"] for c in counts.values()),
         "lost_total": sum(c["lost"] for c in counts.values()),
-        "seq_gaps": gaps,
         "memory": memory_summary(r["rss"]),
         "rss_series_mib": {
             n: [[round(t), round(k / 1024)] for t, k in v] for n, v in r["rss"].items()

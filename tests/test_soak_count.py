@@ -1,5 +1,5 @@
-"""The soak's accounting (dagcraft.soak.count): published vs recorded per reliable topic, and
-where the missing messages were (Header.seq gaps), on a recording written here."""
+"""The soak's accounting (dagcraft.soak.count): published vs recorded per reliable topic, on a
+recording written here."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ def _hdr(sender: str, seq: int) -> pb.Header:
     return pb.Header(run_id=RUN, sender=sender, seq=seq, stamp_ns=T0 + seq)
 
 
-def test_lost_messages_are_counted_and_located(tmp_path: Path) -> None:
+def test_lost_messages_are_counted_per_sender_and_topic(tmp_path: Path) -> None:
     """The learner publishes 10 messages (seq 1-10: policy, stats alternating), 2 of them lost
     (seq 4 and 7, policy and stats); the sim's 6 rollouts are all recorded. Its last heartbeat
     says what each published."""
@@ -45,16 +45,7 @@ def test_lost_messages_are_counted_and_located(tmp_path: Path) -> None:
             rec.write(topics.HEARTBEAT.key(RUN, service=service), hb.DESCRIPTOR.full_name,
                       hb.SerializeToString(), log_time_ns=T0 + 20_000_000_000)  # fmt: skip
 
-    gaps: dict = {}
-    counts = count(tmp_path, gaps)
+    counts = count(tmp_path)
     assert counts["learner/policy"] == {"published": 5, "recorded": 4, "lost": 1, "extra": 0}
     assert counts["learner/stats"] == {"published": 5, "recorded": 4, "lost": 1, "extra": 0}
     assert counts["sim-0/rollout"] == {"published": 6, "recorded": 6, "lost": 0, "extra": 0}
-    assert gaps["sim-0"] == {"gaps": 0, "missing": 0, "first": []}
-    assert gaps["learner"]["gaps"] == 2 and gaps["learner"]["missing"] == 2
-    # seq 4 (a stats) missing between 3 and 5 (policies); at_s: seq 5's time, 4 s after seq 1
-    assert gaps["learner"]["first"] == [
-        {"after": "policy", "before": "policy", "missing": 1, "at_s": 4.0},
-        {"after": "stats", "before": "stats", "missing": 1, "at_s": 7.0},
-    ]
-    assert count(tmp_path) == counts  # without the gaps: the same counts
