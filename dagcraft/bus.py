@@ -122,6 +122,16 @@ DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 #: (the launcher's children inherit it), so a deployment can lower the limit without a flag.
 MAX_PAYLOAD_ENV = "DAGCRAFT_MAX_PAYLOAD_BYTES"
 
+#: How long a session waits for room in a full send queue of a reliable (BLOCK) topic before it
+#: gives the link up (Zenoh's ``transport/link/tx/queue/congestion_control/block/wait_before_close``;
+#: Zenoh's default is 5 s). Measured: a subscriber whose callback stalled 8 s lost 1,223 of
+#: 2,800 reliable messages to the router closing its link after 5 s ("Unable to push non
+#: droppable network message ... Closing transport!"); the bus promises that publishers slow
+#: down instead. So dagcraft waits 30 s: a stall shorter than that pauses the publishers of
+#: that link and loses nothing. A frozen process (SIGSTOP) still drops out after Zenoh's
+#: lease (10 s). Set ``extra`` (or a config file) to change it.
+BLOCK_WAIT_S = 30.0
+
 # How long Bus.close waits for the router to take in what the bus published (Bus.flush).
 FLUSH_TIMEOUT_S = 2.0
 
@@ -311,7 +321,10 @@ def config_dict(
         },
         # Stamp what we publish, so recorders get the publisher's clock (HLC, unix-epoch ns).
         "timestamping": {"enabled": True},
-    }
+        # A stalled subscriber slows its publishers down rather than lose its link (BLOCK_WAIT_S)
+        "transport": {"link": {"tx": {"queue": {"congestion_control": {
+            "block": {"wait_before_close": round(BLOCK_WAIT_S * 1e6)}}}}}},
+    }  # fmt: skip
     if gossip:
         cfg["scouting"]["gossip"]["multihop"] = False
     if connect_timeout_s is not None:

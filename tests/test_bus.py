@@ -366,6 +366,49 @@ def test_close_flushes_what_the_bus_published(router: Router, sub: Bus, monkeypa
     assert loud.flush() is False  # closed
 
 
+def _stalled_subscriber_run(router_extra: dict | None, settle_s: float) -> tuple[int, int]:
+    """A raw subscriber whose callback stalls 3 s at the 50th of a stream of reliable 100 KB
+    messages (200/s for 5 s); returns (published, received)."""
+    got, stalled = [0], threading.Event()
+
+    def slow(key: str, *_: object) -> None:
+        got[0] += 1
+        if got[0] == 50 and not stalled.is_set():
+            stalled.set()
+            time.sleep(3.0)
+
+    big = pb.PolicyWeights(tensors=[pack_array("w", np.zeros(25_000, np.float32))])
+    key = topics.POLICY.key(RUN)
+    with (
+        Router(extra=router_extra) as r,
+        Bus.connect(r.endpoint, name="slow") as sub,
+        Bus.connect(r.endpoint, name="fast") as pub,
+    ):
+        sub.subscribe_raw(topics.everything(RUN), slow)
+        ready(pub, key)
+        n, t0 = 0, time.monotonic()
+        while time.monotonic() - t0 < 5.0:
+            pub.publish(key, big)
+            n += 1
+            time.sleep(max(0.0, t0 + n / 200 - time.monotonic()))
+        wait_for(lambda: got[0] >= n, settle_s)
+        return n, got[0]
+
+
+def test_a_stalled_subscriber_slows_the_publisher_and_loses_nothing() -> None:
+    """Zenoh gives a link up when a BLOCK queue stays full ``wait_before_close`` (its default
+    5 s; 1 s here, to see it quickly): what is sent meanwhile is lost. dagcraft's configs wait
+    BLOCK_WAIT_S (30 s), so a stall of 3 s pauses the publisher and nothing is lost."""
+    from dagcraft.bus import BLOCK_WAIT_S
+
+    assert BLOCK_WAIT_S >= 10
+    short = {"transport/link/tx/queue/congestion_control/block/wait_before_close": 1_000_000}
+    sent, got = _stalled_subscriber_run(short, settle_s=3.0)
+    assert got < sent, "with a 1 s wait the router should have closed the stalled link"
+    sent, got = _stalled_subscriber_run(None, settle_s=10.0)
+    assert got == sent
+
+
 def test_flush_without_a_router_returns_false_at_once() -> None:
     r = Router()
     bus = Bus.connect(r.endpoint, name="orphan")

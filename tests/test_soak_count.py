@@ -20,7 +20,7 @@ def _hdr(sender: str, seq: int) -> pb.Header:
 
 def test_lost_messages_are_counted_per_sender_and_topic(tmp_path: Path) -> None:
     """The learner publishes 10 messages (seq 1-10: policy, stats alternating), 2 of them lost
-    (seq 4 and 7, policy and stats); the sim's 6 rollouts are all recorded. Its last heartbeat
+    (seq 4 and 7: a stats and a policy); the sim's 6 rollouts are all recorded. Its last heartbeat
     says what each published."""
     lost = {4, 7}
     with McapRecorder(tmp_path / "segment-000.mcap", background_flush=False) as rec:

@@ -18,6 +18,7 @@ import os
 import secrets
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -106,6 +107,16 @@ def test_right_password_connects_and_flows_over_tls(pki: Path, router: str) -> N
         learner.subscribe(topics.ROLLOUT.subscription("r"), lambda k, m: got.append(m))
         key = topics.ROLLOUT.key("r", worker=0)
         assert wait_for(lambda: (sim.publish(key, pb.RolloutBatch(worker=0)), got)[1], 10.0, 0.1)
+
+
+def test_every_user_may_flush_before_it_closes(pki: Path, router: str) -> None:
+    """Bus.close's flush is a query on dagcraft/_flush/...; the ACL lets every user send it,
+    so closing waits one round trip, not FLUSH_TIMEOUT_S."""
+    for user in GEN.USERS:
+        with _client(pki, router, user) as bus:
+            t0 = time.monotonic()
+            assert bus.flush(timeout_s=5.0) is True, user
+            assert time.monotonic() - t0 < 1.0, user
 
 
 @pytest.mark.parametrize(("user", "password"), [("sim", "wrong"), ("nobody", "x"), ("sim", "")])
