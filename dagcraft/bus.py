@@ -109,12 +109,12 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-#: Host of every endpoint unless a caller names another one.
 # Zenoh's own (Rust) log stays off unless $RUST_LOG asks for it (``RUST_LOG=zenoh=warn``: a
 # closed link, a defragmentation error ...); it then goes to the process's stdout, which
 # ``dagcraft up`` puts in the run's log.
 zenoh.try_init_log_from_env()
 
+#: Host of every endpoint unless a caller names another one.
 DEFAULT_HOST = "127.0.0.1"
 #: Largest payload a subscriber accepts (and a publisher sends) unless configured otherwise.
 DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
@@ -132,7 +132,7 @@ MAX_PAYLOAD_ENV = "DAGCRAFT_MAX_PAYLOAD_BYTES"
 #: lease (10 s). Set ``extra`` (or a config file) to change it.
 BLOCK_WAIT_S = 30.0
 
-# How long Bus.close waits for the router to take in what the bus published (Bus.flush).
+#: How long Bus.close waits for the router to take in what the bus published (Bus.flush).
 FLUSH_TIMEOUT_S = 2.0
 
 #: Why a received sample may be rejected (the keys of :attr:`Bus.rejected`).
@@ -1142,16 +1142,14 @@ class Bus:
         with self._lock:
             self._flushes += 1
             key = f"{FLUSH}/{self._session.zid()}/{self._flushes}"
+        t0 = time.monotonic()
         try:
-            replies = self._session.get(key, timeout=float(timeout_s))
-            t_end = time.monotonic() + timeout_s
-            for _ in replies:  # ends when the query is final; nothing replies
-                if time.monotonic() > t_end:
-                    return False
+            for _ in self._session.get(key, timeout=float(timeout_s)):
+                pass  # nothing replies: the loop ends when the query is final or timed out
         except zenoh.ZError as e:  # closing meanwhile
             logger.debug("flushing %s: %s", self.name, e)
             return False
-        return True
+        return time.monotonic() - t0 < timeout_s  # final before the timeout: the router answered
 
     def close_subscriptions(self) -> None:
         """Undeclare every subscriber (waiting for running callbacks) but keep publishing:
