@@ -2,26 +2,16 @@
 
 With bf16 autocast, oneDNN and PyTorch's ideep layer cache a kernel per matmul shape; the
 minibatch size followed the number of unpaused transitions, a new shape nearly every update, and
-the learner's RSS grew 4-7 MiB per update. Minibatch sizes are now quantized and both caches
-bounded. These checks are the cheap part; the 10-minute soak (``dagcraft bench soak``) measures.
+the learner's RSS grew 4-7 MiB per update. Paused transitions are now masked in the loss (the
+minibatch is always the rollout's ``T x N`` over the minibatch count) and both caches are
+bounded (tests/test_mappo.py checks the shapes). These checks are the cheap part; the soak (``dagcraft bench soak``) measures.
 """
 
 from __future__ import annotations
 
 import os
 
-from dagcraft.services.learner import mappo
 from dagcraft.soak import memory_summary
-
-
-def test_minibatch_sizes_are_quantized() -> None:
-    sizes = {mappo.minibatch_size(n, 4) for n in range(10_000, 16_385)}
-    assert len(sizes) <= 4096 // mappo.MB_QUANTUM
-    assert all(s % mappo.MB_QUANTUM == 0 for s in sizes)
-    for n in range(10_000, 16_385, 97):  # an epoch leaves out fewer than 4 quanta of samples
-        assert 0 <= n - 4 * mappo.minibatch_size(n, 4) < 4 * mappo.MB_QUANTUM
-    assert mappo.minibatch_size(100, 4) == 25  # tiny batches: unchanged
-    assert mappo.minibatch_size(3, 4) == 1
 
 
 def test_kernel_caches_are_bounded_unless_configured() -> None:

@@ -227,6 +227,45 @@ def test_envs_paused_while_awaiting_the_commander_are_not_samples():
     assert math.isfinite(stats["policy_loss"])
 
 
+def test_the_minibatch_shape_does_not_follow_the_paused_count(monkeypatch) -> None:
+    """Rollouts with 0, a few and most transitions paused are trained in minibatches of one
+    shape (the rollout's T x N / 4), and every update still counts only the real samples."""
+    cfg = small_cfg(num_minibatches=4)
+    learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    ro = collect(learner, cfg)
+    shapes: set[tuple[int, ...]] = set()
+    forward = learner.critic.forward
+    monkeypatch.setattr(
+        learner.critic, "forward", lambda x: shapes.add(tuple(x.shape)) or forward(x)
+    )
+    rng = np.random.default_rng(0)
+    for paused_share in (0.0, 0.1, 0.7):
+        ro.masks = rng.random(ro.masks.shape) >= paused_share
+        stats = learner.update(ro)
+        assert stats["samples"] == int(ro.masks.sum())
+    whole = (N_STEPS + 1, N_ENVS, shapes and next(iter(shapes))[-1])
+    minibatch = {s for s in shapes if s != whole}
+    assert minibatch == {(N_STEPS * N_ENVS // 4, whole[-1])}
+
+
+def test_minibatch_size_is_cleanrls() -> None:
+    assert minibatch_size(16_384, 4) == 4096
+    assert minibatch_size(100, 4) == 25
+    assert minibatch_size(3, 4) == 1
+
+
+def test_a_minibatch_with_no_real_transition_takes_no_step() -> None:
+    cfg = small_cfg(num_minibatches=4, num_epochs=1)
+    learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    ro = collect(learner, cfg)
+    ro.masks[:] = False
+    before = weights(learner)
+    stats = learner.update(ro)
+    assert stats["samples"] == 0
+    for k, v in weights(learner).items():
+        assert torch.equal(v, before[k]), k
+
+
 def test_masking_changes_the_sample_count():
     cfg = small_cfg()
     learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)

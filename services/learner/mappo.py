@@ -7,7 +7,8 @@ thesis (Listing 5) on CleanRL's k3 estimator ``(ratio - 1) - log ratio``: with `
 minibatch`` the first minibatch whose estimate exceeds ``target_kl`` is not applied and the
 update ends there (Listing 5's ``break``); with ``epoch_mean`` the remaining epochs are skipped
 once an epoch's mean estimate exceeds it. Either way the update counts one early stop. Paused
-transitions (mask False) are left out.
+transitions (mask False) stay in the batch with weight 0 (every loss term and statistic is a
+mean over the real ones), so every update has the same tensor shapes (see :func:`minibatch_size`).
 """
 
 from __future__ import annotations
@@ -41,23 +42,26 @@ def native_bf16() -> bool:
     )
 
 
-#: Minibatch sizes are rounded down to a multiple of this (see :func:`minibatch_size`).
-MB_QUANTUM = 64
-
-
 def minibatch_size(size: int, num_minibatches: int) -> int:
-    """``size // num_minibatches`` rounded down to a multiple of :data:`MB_QUANTUM` (when that
-    leaves at least one quantum).
+    """``size // num_minibatches`` (at least 1): CleanRL's minibatch, the remainder left out.
 
-    Why: paused transitions are masked out, so the sample count differs every update; with
-    bf16 autocast, oneDNN builds and caches kernels per matmul shape, and a new minibatch shape
-    every update grew the learner's native memory by 4-7 MiB per update (measured in the soak,
-    Python heap flat; bounded only by the caches' 1,024 entries each, GiBs). A quantum of 64 leaves at most ``4096 / 64 = 64`` shapes
-    per minibatch count; an epoch leaves out fewer than ``num_minibatches * 64`` random
-    samples (a different random set every epoch).
+    ``size`` is the rollout's whole ``T x N``, paused transitions included (they are masked in
+    the loss, not dropped), so the minibatch shape is the same every update. Why it matters:
+    with bf16 autocast, oneDNN builds and caches kernels per matmul shape, and when the size
+    followed the count of unpaused transitions (a new shape nearly every update in services
+    mode) the learner's native memory grew 4-7 MiB per update, then churned in the bounded
+    caches (docs/reliability.md).
     """
-    mb = max(1, size // num_minibatches)
-    return mb - mb % MB_QUANTUM if mb >= MB_QUANTUM else mb
+    return max(1, size // num_minibatches)
+
+
+def _wmean(x: torch.Tensor, w: torch.Tensor | None, count: torch.Tensor | None) -> torch.Tensor:
+    """Mean of ``x`` (rows first) over the rows whose weight ``w`` is 1 (``count`` of them);
+    the plain mean when nothing is paused (``w`` None), so such runs are bit for bit as before."""
+    if w is None:
+        return x.mean()
+    per_row = x[0].numel()
+    return (x * w.view(-1, *([1] * (x.dim() - 1)))).sum() / (count * per_row)
 
 
 class MAPPOLearner:
@@ -105,16 +109,20 @@ class MAPPOLearner:
         real = ro.masks.reshape(-1)
         td_real = td.reshape(-1, a)[real]
 
+        # The whole T x N batch, paused transitions too (weight 0): the same shapes every update
         obs = obs_from_state(self.spec, ro.state[:t_len], ro.options[:t_len], self.obs_mode)
-        b_obs = torch.from_numpy(obs.reshape(-1, a, obs.shape[-1])[real])
-        b_act = torch.from_numpy(ro.actions.reshape(-1, a)[real].astype(np.int64))
-        b_logp = torch.from_numpy(ro.logp.reshape(-1, a)[real])
-        b_adv = torch.from_numpy(adv.reshape(-1, a)[real])
-        b_ret = torch.from_numpy(ret.reshape(-1, a)[real])
-        b_val = torch.from_numpy(values[:-1].reshape(-1, a)[real])
-        b_crit = crit_in[:-1].reshape(t_len * n, -1)[torch.from_numpy(real)]
-        batch = (b_obs, b_act, b_logp, b_adv, b_ret, b_val, b_crit)
-        size = b_obs.shape[0]
+        b_obs = torch.from_numpy(obs.reshape(-1, a, obs.shape[-1]))
+        b_act = torch.from_numpy(ro.actions.reshape(-1, a).astype(np.int64))
+        b_logp = torch.from_numpy(ro.logp.reshape(-1, a))
+        b_adv = torch.from_numpy(adv.reshape(-1, a))
+        b_ret = torch.from_numpy(ret.reshape(-1, a))
+        b_val = torch.from_numpy(values[:-1].reshape(-1, a))
+        b_crit = crit_in[:-1].reshape(t_len * n, -1)
+        batch = [b_obs, b_act, b_logp, b_adv, b_ret, b_val, b_crit]
+        paused = not real.all()
+        if paused:
+            batch.append(torch.from_numpy(real.astype(np.float32)))
+        size = t_len * n
         mb_size = minibatch_size(size, cfg.num_minibatches)
 
         kls, clipfracs, early_stop, epochs_run = [], [], False, 0
@@ -126,9 +134,13 @@ class MAPPOLearner:
             for lo in range(0, size - mb_size + 1, mb_size):
                 mb = perm[lo : lo + mb_size]
                 # index_select, not t[mb]: ~4x faster gathers of rows on CPU (docs/benchmarks.md)
-                m_obs, m_act, m_logp, m_adv, m_ret, m_val, m_crit = (
+                m_obs, m_act, m_logp, m_adv, m_ret, m_val, m_crit, *m_w = (
                     t.index_select(0, mb) for t in batch
                 )
+                m_w = m_w[0] if paused else None
+                count = m_w.sum() if paused else None
+                if paused and not count:
+                    continue  # every transition of this minibatch was paused: no step
                 with self._autocast(self.bf16):
                     logits = self.actor.net(m_obs)
                 logp_all = torch.log_softmax(logits.float(), dim=-1)  # (m, A, 5)
@@ -136,25 +148,33 @@ class MAPPOLearner:
                 logratio = new_logp - m_logp
                 ratio = logratio.exp()
                 with torch.no_grad():
-                    epoch_kls.append(self._approx_kl(ratio, logratio))
-                    clipfracs.append(((ratio - 1.0).abs() > cfg.clip_eps).float().mean().item())
+                    epoch_kls.append(self._approx_kl(ratio, logratio, m_w, count))
+                    clipped = ((ratio - 1.0).abs() > cfg.clip_eps).float()
+                    clipfracs.append(_wmean(clipped, m_w, count).item())
                 if per_minibatch and epoch_kls[-1] > cfg.target_kl:
                     early_stop = True  # Listing 5: this minibatch's step is not taken
                     break
                 mb_adv = m_adv
-                if cfg.norm_adv:
+                if cfg.norm_adv and not paused:
                     mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                pg_l = torch.max(
+                elif cfg.norm_adv:  # mean and unbiased std over the real transitions
+                    mu = _wmean(mb_adv, m_w, count)
+                    dev2 = (mb_adv - mu) ** 2 * m_w[:, None]
+                    std = (dev2.sum() / (count * a - 1).clamp(min=1)).sqrt()
+                    mb_adv = (mb_adv - mu) / (std + 1e-8)
+                pg_l = _wmean(torch.max(
                     -mb_adv * ratio, -mb_adv * ratio.clamp(1 - cfg.clip_eps, 1 + cfg.clip_eps)
-                ).mean()
-                ent = -(logp_all.exp() * logp_all).sum(-1).mean()
+                ), m_w, count)  # fmt: skip
+                ent = _wmean(-(logp_all.exp() * logp_all).sum(-1), m_w, count)
                 with self._autocast(self.bf16):
                     v = self.critic(m_crit).float()
                 if cfg.clip_vloss:
                     v_clip = m_val + (v - m_val).clamp(-cfg.clip_eps, cfg.clip_eps)
-                    v_l = 0.5 * torch.max((v - m_ret) ** 2, (v_clip - m_ret) ** 2).mean()
+                    v_l = 0.5 * _wmean(
+                        torch.max((v - m_ret) ** 2, (v_clip - m_ret) ** 2), m_w, count
+                    )
                 else:
-                    v_l = 0.5 * ((v - m_ret) ** 2).mean()
+                    v_l = 0.5 * _wmean((v - m_ret) ** 2, m_w, count)
                 loss = pg_l - cfg.ent_coef * ent + cfg.vf_coef * v_l
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
@@ -171,10 +191,9 @@ class MAPPOLearner:
         self.kl_early_stops += early_stop
         self.updates += 1
         self.version += 1
-        var_y = float(np.var(b_ret.numpy()))
-        explained = (
-            float("nan") if var_y == 0 else 1.0 - float(np.var((b_ret - b_val).numpy())) / var_y
-        )
+        r_ret, r_val = b_ret.numpy()[real], b_val.numpy()[real]
+        var_y = float(np.var(r_ret)) if len(r_ret) else 0.0
+        explained = float("nan") if var_y == 0 else 1.0 - float(np.var(r_ret - r_val)) / var_y
         return {
             "update": self.updates,
             "policy_version": self.version,
@@ -193,13 +212,14 @@ class MAPPOLearner:
             else [0.0] * a,
             "td_error_var": [float(x) for x in td_real.var(axis=0)] if len(td_real) else [0.0] * a,
             "update_seconds": time.perf_counter() - start,
-            "samples": size,
+            "samples": int(real.sum()),
         }
 
     @staticmethod
-    def _approx_kl(ratio: torch.Tensor, logratio: torch.Tensor) -> float:
-        """CleanRL's k3 estimate of KL(old || new) over a minibatch (>= 0, low variance)."""
-        return ((ratio - 1) - logratio).mean().item()
+    def _approx_kl(ratio: torch.Tensor, logratio: torch.Tensor, w=None, count=None) -> float:
+        """CleanRL's k3 estimate of KL(old || new) over a minibatch's real transitions (>= 0,
+        low variance)."""
+        return _wmean((ratio - 1) - logratio, w, count).item()
 
     # ---- weights and checkpoints ---------------------------------------------------------------
     def policy_state(self) -> dict:
