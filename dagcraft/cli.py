@@ -259,7 +259,8 @@ def _up(args: argparse.Namespace) -> int:
 
 # ---- recordings ------------------------------------------------------------------------------------
 def _dashboard_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", type=Path, help="an indexed .mcap file (recover a crashed one first)")
+    p.add_argument("file", type=Path, help="an indexed .mcap file (recover a crashed one first), "
+                   "or a run folder: all its segments in order")  # fmt: skip
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=9180)
     p.add_argument("--speed", type=float, default=0.0,
@@ -664,7 +665,7 @@ COMMANDS: tuple[Command, ...] = (
             _router_args, _router),
     Command("health", "is a service alive? (its last heartbeat file; for healthchecks)",
             _health_args, _health),
-    Command("dashboard", "the dashboard of a recording (an MCAP file)", _dashboard_args, _dashboard),
+    Command("dashboard", "the dashboard of a recording (an MCAP file or a run folder)", _dashboard_args, _dashboard),
     Command("mcap", "inspect or repair recordings", sub=(
         Command("info", "topics, message counts, time range",
                 lambda p: p.add_argument("file", type=Path), _mcap_info),

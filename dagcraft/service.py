@@ -89,6 +89,11 @@ class ServiceConfig:
     learner P+2, sim-i P+3+i."""
     dashboard_port: int | None = None
     """Monitor: the dashboard's port: None = 9180, 0 = a free port, negative = no dashboard."""
+    segment_mb: float = 512.0
+    """Monitor: start the next recording segment once the current one holds this many MiB
+    (0: one segment for the whole run). An MCAP writer keeps its file's chunk index in memory
+    until the file closes (~1.4 KB a chunk, about one chunk per update), so an unbounded
+    segment grows the monitor by ~12 MiB an hour (docs/reliability.md)."""
     tensorboard: str | None = None
     """Learner: also write the training statistics as TensorBoard event files to this folder."""
     deterministic: bool = False

@@ -158,7 +158,7 @@ def soak(minutes: float = 3.0, config: str = "configs/hrl_oracle.yaml", sample_s
         run_dir = Path(tmp) / "run"
         r = run_stack(minutes, config, run_dir, sample_s)
         counts = count(run_dir)
-        segments = len(list(run_dir.glob("segment-*.mcap")))
+        segs = [info(seg) for seg in sorted(run_dir.glob("segment-*.mcap"))]
     if log_file:
         Path(log_file).write_text(r["text"])
     return {
@@ -169,7 +169,13 @@ def soak(minutes: float = 3.0, config: str = "configs/hrl_oracle.yaml", sample_s
         "crashed_exit_code": r["crashed"],
         "updates_logged": len(re.findall(r"learner: .*\| lag", r["text"])),
         "tracebacks": r["text"].count("Traceback (most recent call last)"),
-        "segments": segments,
+        "segments": len(segs),
+        # what the monitor's MCAP writer indexes in memory until a segment closes: one entry
+        # per chunk (docs/reliability.md, "The monitor's memory")
+        "recording": {
+            "bytes": sum(i["file_size"] for i in segs),
+            "chunks": sum(i["chunks"] for i in segs),
+        },
         "messages": counts,
         "published_total": sum(c["published"] for c in counts.values()),
         "lost_total": sum(c["lost"] for c in counts.values()),

@@ -43,8 +43,9 @@ def summary_lines(stats: dict | None, spec: WorldSpec, run_dir: Path, name: str,
     cmd = str(exe) if exe.exists() else "dagcraft"
     if segments:
         seg = segments[-1]
+        whole = seg if len(segments) == 1 else run_dir  # a run folder: every segment in order
         lines += [f"  recording:  {seg}" + (f" (+{len(segments) - 1} earlier)" if len(segments) > 1 else ""),
-                  f"  look at it: {cmd} dashboard {seg}   (then http://127.0.0.1:{dashboard_port}/)"]  # fmt: skip
+                  f"  look at it: {cmd} dashboard {whole}   (then http://127.0.0.1:{dashboard_port}/)"]  # fmt: skip
     lines.append(
         f"  stats:      {run_dir / 'stats.jsonl'}; checkpoint: {run_dir / 'checkpoint.pt'}"
     )

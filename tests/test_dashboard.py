@@ -23,7 +23,8 @@ from dagcraft.services.monitor.dashboard import (
     feed_recording,
     serve_recording,
 )
-from dagcraft.services.monitor.recorder import SegmentedRecorder
+from dagcraft.services.monitor.recorder import SegmentedRecorder, recording_files
+from dagcraft.services.monitor.replay import _world_of
 from dagcraft.world import load_world
 
 RUN = "dash"
@@ -181,8 +182,8 @@ def test_busy_port_fails_at_once(spec) -> None:
         server.close()
 
 
-def _record(spec, directory: Path) -> Path:
-    rec = SegmentedRecorder(".", RUN, directory=directory, flush_interval_s=1.0)
+def _record(spec, directory: Path, **kwargs) -> Path:
+    rec = SegmentedRecorder(".", RUN, directory=directory, flush_interval_s=1.0, **kwargs)
     for n, (key, msg) in enumerate(_messages(spec)):
         stamp = 10**18 + n * 10**7
         msg.header.stamp_ns = stamp
@@ -206,8 +207,36 @@ def test_a_recording_feeds_the_same_state(spec, tmp_path: Path) -> None:
     _check_snapshot(paced.snapshot(), spec)
 
 
-def test_serve_recording_until_stopped(spec, tmp_path: Path, monkeypatch) -> None:
-    path = _record(spec, tmp_path)
+def test_a_run_folder_of_many_segments_feeds_the_same_state(spec, tmp_path: Path) -> None:
+    """A monitor that rotated its segments (``--segment-mb``): the run folder is the recording.
+    The world, published once at the start, is found from any of its segments."""
+    _record(spec, tmp_path, max_bytes=1)  # every write fills its segment: one message each
+    files = recording_files(tmp_path)
+    assert len(files) == len(_messages(spec))
+    state = DashboardState(spec, run_id=RUN)
+    for f in files:
+        feed_recording(state, f)
+    _check_snapshot(state.snapshot(), spec)
+
+    other = load_world("worlds/suite/gen-k3-d4-t0.yaml")
+    rec = SegmentedRecorder(".", RUN, directory=tmp_path / "other", max_bytes=1)
+    world = pb.WorldSpec(name=other.name, source_yaml=other.source_yaml)
+    rec.write(topics.WORLD.key(RUN), world.DESCRIPTOR.full_name, world.SerializeToString())
+    rec.write(
+        topics.STATS.key(RUN), "dagcraft.v1.TrainingStats", _stats(1, other).SerializeToString()
+    )
+    rec.close()
+    later = recording_files(tmp_path / "other")[-1]
+    assert later.name == "segment-001.mcap"
+    assert _world_of(later).name == _world_of(tmp_path / "other").name == other.name != spec.name
+
+
+@pytest.mark.parametrize("whole_folder", [False, True])
+def test_serve_recording_until_stopped(spec, tmp_path: Path, monkeypatch, whole_folder) -> None:
+    """``dagcraft dashboard FILE.mcap``, and ``dagcraft dashboard RUN_DIR`` on a run whose
+    monitor rotated its segments."""
+    path = _record(spec, tmp_path, max_bytes=1 if whole_folder else None)
+    path = tmp_path if whole_folder else path
     servers: list[DashboardServer] = []
     real_start = DashboardServer.start
 

@@ -335,6 +335,41 @@ def test_existing_file_is_not_overwritten(tmp_path: Path) -> None:
     assert path.read_bytes() == before
 
 
+def test_segments_rotate_at_max_bytes(tmp_path: Path) -> None:
+    """A segment that reaches ``max_bytes`` is closed (indexed, readable) and the next one
+    opened by the same write: every message is recorded exactly once, in order, and no segment
+    outgrows the bound by more than the chunk that crossed it."""
+    chunk, bound = 16 << 10, 64 << 10
+    seg = SegmentedRecorder(tmp_path, RUN, max_bytes=bound, chunk_size=chunk,
+                            flush_interval_s=30.0, compression="none")  # fmt: skip
+    key = f"dagcraft/{RUN}/sim/0/frame"
+    for i in range(400):
+        frame = _frame(i)
+        frame.agent_x.extend(range(1000, 1400))  # ~800 bytes a message: ~320 KB in all
+        seg.write(key, "dagcraft.v1.Frame", frame.SerializeToString())
+    seg.close()
+    files = seg.segments()
+    assert len(files) >= 4
+    for f in files:
+        i = info(f)
+        assert i["indexed"] and int(i["metadata"]["segment"]) == int(f.stem.split("-")[1])
+        assert i["file_size"] <= bound + 2 * chunk
+    steps = [decode(r).step for f in files for r in read_messages(f)]
+    assert steps == list(range(400))
+    assert seg.bytes_written == sum(f.stat().st_size for f in files)  # the monitor's mcap_bytes
+
+
+def test_no_max_bytes_is_one_segment(tmp_path: Path) -> None:
+    for max_bytes in (None, 0):
+        seg = SegmentedRecorder(tmp_path / str(max_bytes), RUN, max_bytes=max_bytes,
+                                chunk_size=1024)  # fmt: skip
+        for i in range(200):
+            seg.write(f"dagcraft/{RUN}/sim/0/frame", "dagcraft.v1.Frame",
+                      _frame(i).SerializeToString())  # fmt: skip
+        seg.close()
+        assert len(seg.segments()) == 1
+
+
 def test_segmented_recorder_numbering_never_overwrites(tmp_path: Path) -> None:
     seg = SegmentedRecorder(tmp_path, RUN, flush_interval_s=0.5)
     run_dir = tmp_path / "runs" / RUN

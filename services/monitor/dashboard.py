@@ -390,17 +390,27 @@ def feed_recording(state: DashboardState, path: str | Path, *, speed: float = 0.
 
 def serve_recording(path: str | Path, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
                     speed: float = 0.0, stop: threading.Event | None = None) -> int:  # fmt: skip
-    """``dagcraft dashboard FILE.mcap``: the dashboard of a recording, until ``stop`` or Ctrl-C."""
+    """``dagcraft dashboard FILE.mcap|RUN_DIR``: the dashboard of a recording (one file, or
+    every segment of a run folder in order), until ``stop`` or Ctrl-C."""
+    from dagcraft.services.monitor.recorder import recording_files
     from dagcraft.services.monitor.replay import _world_of
 
     path = Path(path)
-    if not path.is_file():
+    files = recording_files(path)
+    if not files:
         raise FileNotFoundError(f"no recording at {path}")
     stop = stop or threading.Event()
-    state = DashboardState(_world_of(path), run_id=path.parent.name)
+    run_id = path.name if path.is_dir() else path.parent.name
+    state = DashboardState(_world_of(path), run_id=run_id)
     server = DashboardServer(state, host, port).start()
-    feeder = threading.Thread(target=feed_recording, args=(state, path),
-                              kwargs={"speed": speed, "stop": stop}, daemon=True)  # fmt: skip
+
+    def feed() -> None:
+        for file in files:
+            if stop.is_set():
+                break
+            feed_recording(state, file, speed=speed, stop=stop)
+
+    feeder = threading.Thread(target=feed, daemon=True)
     feeder.start()
     log.info("dashboard of %s on %s (Ctrl-C to stop)", path, server.url)
     try:

@@ -424,8 +424,10 @@ class SegmentedRecorder:
     The first segment is the next free number in the run folder (``000`` in a new run), so a
     restarted monitor continues where the previous one stopped and never overwrites a segment
     (files are created exclusively). :meth:`new_segment` closes the current segment cleanly and
-    opens the next. Keyword arguments go to :class:`McapRecorder`; the metadata of each segment
-    also holds ``run_id`` and ``segment``.
+    opens the next; with ``max_bytes`` a write that takes the segment to that size does so too
+    (the writer's chunk index, held in memory until its file closes, stays bounded). Keyword
+    arguments go to :class:`McapRecorder`; the metadata of each segment also holds ``run_id``
+    and ``segment``.
     """
 
     def __init__(
@@ -434,16 +436,21 @@ class SegmentedRecorder:
         run_id: str,
         *,
         directory: str | os.PathLike[str] | None = None,
+        max_bytes: int | None = None,
         **recorder_kwargs: Any,
     ) -> None:
-        """``directory`` overrides ``<root>/runs/<run_id>`` (a run directory chosen by the user)."""
+        """``directory`` overrides ``<root>/runs/<run_id>`` (a run directory chosen by the user);
+        ``max_bytes``: the size at which a segment is closed and the next one opened (None or
+        0: never)."""
         if not _RUN_ID.match(run_id) or run_id in {".", ".."}:
             raise ValueError(f"run id {run_id!r} is not a valid folder name")
         recorder_kwargs.pop("overwrite", None)
         self.run_id = run_id
+        self.max_bytes = max_bytes or None
         self.directory = Path(directory) if directory is not None else Path(root) / "runs" / run_id
         self._kwargs = recorder_kwargs
         self._lock = threading.Lock()
+        self._earlier_bytes = 0
         self.segment = -1
         self.recorder: McapRecorder = self._open_next()
 
@@ -464,8 +471,13 @@ class SegmentedRecorder:
         log_time_ns: int | None = None,
         publish_time_ns: int | None = None,
     ) -> None:
-        """:meth:`McapRecorder.write` on the current segment."""
-        self.recorder.write(key, message_type, payload, log_time_ns, publish_time_ns)
+        """:meth:`McapRecorder.write` on the current segment; first on to the next one when the
+        current one holds messages and has reached ``max_bytes`` (so no segment is empty)."""
+        with self._lock:
+            rec = self.recorder
+            if self.max_bytes is not None and rec.messages and rec.bytes_written >= self.max_bytes:
+                self._next_locked()
+            self.recorder.write(key, message_type, payload, log_time_ns, publish_time_ns)
 
     def flush(self) -> None:
         self.recorder.flush()
@@ -477,9 +489,24 @@ class SegmentedRecorder:
     def new_segment(self) -> Path:
         """Close the current segment and open the next free one; returns its path."""
         with self._lock:
-            self.recorder.close()
-            self.recorder = self._open_next()
+            self._next_locked()
             return self.recorder.path
+
+    @property
+    def bytes_written(self) -> int:
+        """Bytes of every segment this recorder wrote, the current one so far included."""
+        return self._earlier_bytes + self.recorder.bytes_written
+
+    def _next_locked(self, abandon: bool = False) -> None:
+        """Finish (or abandon) the current segment and open the next; if that raises, the old
+        one stays current (and is not counted twice)."""
+        old = self.recorder
+        if abandon:
+            old.abandon()
+        else:
+            old.close()
+        self.recorder = self._open_next()
+        self._earlier_bytes += old.bytes_written
 
     def close(self) -> None:
         """Finish the current segment; one that failed (a disk error) is only abandoned."""
@@ -492,8 +519,7 @@ class SegmentedRecorder:
         """After a disk error: abandon the current segment and open the next free one (raises
         ``OSError`` while the disk is still full / read-only; the old segment stays current)."""
         with self._lock:
-            self.recorder.abandon()
-            self.recorder = self._open_next()
+            self._next_locked(abandon=True)
             return self.recorder.path
 
     def __enter__(self) -> Self:
@@ -523,6 +549,18 @@ class SegmentedRecorder:
                 continue
             self.segment = number
             return recorder
+
+
+def recording_files(path: str | os.PathLike[str]) -> list[Path]:
+    """The MCAP files of a recording given as one file or as a run folder, in reading order:
+    a folder's ``segment-NNN.mcap`` by number (then any other ``*.mcap`` by name); ``[]`` when
+    there are none."""
+    path = Path(path)
+    if path.is_file():
+        return [path]
+    segments = [p for _, p in _list_segments(path)]
+    others = sorted(p for p in path.glob("*.mcap") if p not in segments) if path.is_dir() else []
+    return segments + others
 
 
 def _list_segments(directory: Path) -> list[tuple[int, Path]]:

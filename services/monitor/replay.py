@@ -41,7 +41,7 @@ from dagcraft import topics as topics_mod
 from dagcraft.bus import Bus
 from dagcraft.proto import pb
 from dagcraft.render import FrameState
-from dagcraft.services.monitor.recorder import read_messages
+from dagcraft.services.monitor.recorder import read_messages, recording_files
 
 __all__ = ["render_frames", "replay", "rewrite_run", "run_replay", "topic_filter"]
 
@@ -182,20 +182,31 @@ def replay(
 
 
 def _world_of(path: str | os.PathLike[str]):
-    """The world of a recording: its first WorldSpec message, else the default world."""
+    """The world of a recording (a file or a run folder): its first WorldSpec message; for a
+    later segment of a run (the world is published once, at the start) the first one among its
+    run folder's segments; else the default world."""
     from dagcraft.world import load_world, parse_world_text
 
+    path = Path(path)
+    files = recording_files(path)
+    if path.is_file():  # a segment: then the others of its run, in order
+        files += [p for p in recording_files(path.parent) if p != path]
     expr = _wildcard(topics_mod.WORLD)
-    for rec in read_messages(path, topics=[expr]):
-        if rec.message_type != WORLD_TYPE:
-            continue
+    for file in files:
         try:
-            msg = pb.WorldSpec.FromString(rec.payload)
-            if msg.source_yaml:
-                return parse_world_text(msg.source_yaml, f"{path}:{rec.key}")
-        except Exception as exc:  # a garbled world message: fall back to the default world
-            log.warning("unusable world spec in %s (%s); using the default world", path, exc)
-        break
+            records = list(read_messages(file, topics=[expr]))
+        except ValueError:  # a sibling segment that is not indexed (its monitor was killed)
+            continue
+        for rec in records:
+            if rec.message_type != WORLD_TYPE:
+                continue
+            try:
+                msg = pb.WorldSpec.FromString(rec.payload)
+                if msg.source_yaml:
+                    return parse_world_text(msg.source_yaml, f"{file}:{rec.key}")
+            except Exception as exc:  # a garbled world message: fall back to the default world
+                log.warning("unusable world spec in %s (%s); using the default world", file, exc)
+            return load_world(None)
     return load_world(None)
 
 

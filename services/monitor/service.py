@@ -2,9 +2,10 @@
 
 Every sample on ``dagcraft/<run>/**`` is written as it arrived (payload bytes untouched, the
 Zenoh encoding's schema naming the protobuf type) to ``runs/<run>/segment-NNN.mcap``; a
-restarted monitor opens the next segment. Heartbeats are tracked so a silent service is
-reported. Every sample also feeds the live dashboard (:mod:`.dashboard`, on 127.0.0.1:9180 by
-default; ``--dashboard-port -1``: none); the recording's size is one of its Prometheus metrics.
+restarted monitor opens the next segment, and so does a segment that reaches ``--segment-mb``.
+Heartbeats are tracked so a silent service is reported. Every sample also feeds the live
+dashboard (:mod:`.dashboard`, on 127.0.0.1:9180 by default; ``--dashboard-port -1``: none); the
+recording's size is one of its Prometheus metrics.
 
 A disk error while recording (disk full, read-only file system, I/O error) costs the recording,
 never the monitor: one ERROR line per outage, ``mcap_disk_errors`` and ``mcap_dropped`` (the
@@ -36,8 +37,9 @@ class MonitorService(Service):
     def __init__(self, cfg: ServiceConfig, ctx: ServiceContext):
         self.cfg, self.ctx = cfg, ctx
         self.recorder = SegmentedRecorder(
-            ".", cfg.run_id, directory=cfg.directory, flush_interval_s=1.0
-        )
+            ".", cfg.run_id, directory=cfg.directory, flush_interval_s=1.0,
+            max_bytes=int(cfg.segment_mb * 2**20),
+        )  # fmt: skip
         self.last_seen: dict[str, float] = {}
         self.silent: set[str] = set()
         self.rejected = 0
@@ -189,7 +191,7 @@ class MonitorService(Service):
             if not self.retry_recording():
                 self.ctx.state = pb.Heartbeat.STATE_DEGRADED
                 self.ctx.detail = ", ".join(filter(None, [self.ctx.detail, "recording down"]))
-            self.ctx.counters["mcap_bytes"] = self.recorder.recorder.bytes_written
+            self.ctx.counters["mcap_bytes"] = self.recorder.bytes_written
 
     def close(self, quiet_s: float = 0.5, max_wait_s: float = 5.0) -> None:
         """Drain first: wait until the bus has been quiet for ``quiet_s`` (messages still in
