@@ -133,12 +133,14 @@ def test_a_forbidden_publish_is_dropped(pki: Path, router: str) -> None:
         _client(pki, router, "monitor") as monitor,
         _client(pki, router, "sim") as other_sim,
     ):
+        policy, rollout = topics.POLICY.key("r"), topics.ROLLOUT.key("r", worker=0)
         seen: list[str] = []
-        monitor.subscribe_raw("dagcraft/**", lambda k, p, s, t: seen.append(k))
+        policies: list[int] = []  # the versions of the policies the monitor got
+        monitor.subscribe_raw("dagcraft/**", lambda k, p, s, t: seen.append(k) or (
+            k == policy and policies.append(pb.PolicyWeights.FromString(p).version)))  # fmt: skip
         sims: list[pb.PolicyWeights] = []  # another sim process (its own session: a session
         # delivers its own puts to its own subscribers without the router)
         other_sim.subscribe(topics.POLICY.key("r"), lambda k, m: sims.append(m))
-        policy, rollout = topics.POLICY.key("r"), topics.ROLLOUT.key("r", worker=0)
         # the learner's policy reaches the sim (allowed both ways) ...
         assert wait_for(lambda: (learner.publish(policy, pb.PolicyWeights(version=1)), sims)[1],
                         10.0, 0.1)  # fmt: skip
@@ -148,11 +150,11 @@ def test_a_forbidden_publish_is_dropped(pki: Path, router: str) -> None:
             sim.publish(rollout, pb.RolloutBatch(worker=0))
         assert wait_for(lambda: seen.count(rollout) >= 5, 10.0)
         assert all(m.version != 666 for m in sims)
-        # the monitor saw only the learner's policies: its count settles at what the other sim
-        # got (both hear the learner's last put at slightly different moments, so wait)
-        assert wait_for(
-            lambda: seen.count(policy) == len([m for m in sims if m.version == 1]), 5.0
-        ), (seen.count(policy), len(sims))
+        # the monitor saw only the learner's policies (it subscribed before the other sim, so
+        # it may have heard more of the learner's puts: counts are not compared). The sim's
+        # policies went out before its rollouts on the same link, so any that passed the router
+        # would have arrived before the 5 rollouts did.
+        assert policies and set(policies) == {1}, policies
         # and the commander cannot publish rollouts either
         with _client(pki, router, "commander") as commander:
             for _ in range(3):
