@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from dagcraft.proto import pb
-from dagcraft.services.monitor.recorder import decode, read_messages
+from dagcraft.services.monitor.recorder import decode, read_messages, recording_files
 
 KL_THRESHOLD = 0.015
 """The target-KL line drawn on the KL figure (thesis Table 7, delta = 0.015)."""
@@ -154,7 +154,7 @@ def label_of(run_dir: Path) -> tuple[str, str]:
 def load_run(run_dir: Path) -> RunData:
     """Read one run's recordings (every segment, in order) into arrays."""
     label, seed = label_of(run_dir)
-    files = sorted(run_dir.glob("*.mcap"))
+    files = recording_files(run_dir)
     run = RunData(path=run_dir, label=label, seed=seed, files=files)
     stats: list[pb.TrainingStats] = []
     vectors: list[pb.WeightVector] = []

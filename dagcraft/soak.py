@@ -171,7 +171,8 @@ def soak(minutes: float = 3.0, config: str = "configs/hrl_oracle.yaml", sample_s
         "tracebacks": r["text"].count("Traceback (most recent call last)"),
         "segments": len(segs),
         # what the monitor's MCAP writer indexes in memory until a segment closes: one entry
-        # per chunk (docs/reliability.md, "The monitor's memory")
+        # per chunk (docs/reliability.md, "One hour with one minibatch shape and rotating
+        # segments")
         "recording": {
             "bytes": sum(i["file_size"] for i in segs),
             "chunks": sum(i["chunks"] for i in segs),

@@ -243,9 +243,9 @@ def test_the_minibatch_shape_does_not_follow_the_paused_count(monkeypatch) -> No
         ro.masks = rng.random(ro.masks.shape) >= paused_share
         stats = learner.update(ro)
         assert stats["samples"] == int(ro.masks.sum())
-    whole = (N_STEPS + 1, N_ENVS, shapes and next(iter(shapes))[-1])
-    minibatch = {s for s in shapes if s != whole}
-    assert minibatch == {(N_STEPS * N_ENVS // 4, whole[-1])}
+    width = SPEC.state_dim + SPEC.n_agents * len(SPEC.options)  # [s || one-hot options]
+    whole = (N_STEPS + 1, N_ENVS, width)  # the values of the whole rollout, before the epochs
+    assert shapes - {whole} == {(N_STEPS * N_ENVS // 4, width)}
 
 
 def test_minibatch_size_is_cleanrls() -> None:

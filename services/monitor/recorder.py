@@ -424,8 +424,8 @@ class SegmentedRecorder:
     The first segment is the next free number in the run folder (``000`` in a new run), so a
     restarted monitor continues where the previous one stopped and never overwrites a segment
     (files are created exclusively). :meth:`new_segment` closes the current segment cleanly and
-    opens the next; with ``max_bytes`` a write that takes the segment to that size does so too
-    (the writer's chunk index, held in memory until its file closes, stays bounded). Keyword
+    opens the next; with ``max_bytes``, so does the first write after the segment reached that
+    size (the writer's chunk index, held in memory until its file closes, stays bounded). Keyword
     arguments go to :class:`McapRecorder`; the metadata of each segment also holds ``run_id``
     and ``segment``.
     """
@@ -480,11 +480,14 @@ class SegmentedRecorder:
             self.recorder.write(key, message_type, payload, log_time_ns, publish_time_ns)
 
     def flush(self) -> None:
-        self.recorder.flush()
+        with self._lock:
+            self.recorder.flush()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        """:meth:`McapRecorder.add_metadata` on the current segment."""
-        self.recorder.add_metadata(name, data)
+        """:meth:`McapRecorder.add_metadata` on the current segment (under the lock: a note
+        made while another thread rotates goes to the new segment, not the closed one)."""
+        with self._lock:
+            self.recorder.add_metadata(name, data)
 
     def new_segment(self) -> Path:
         """Close the current segment and open the next free one; returns its path."""
