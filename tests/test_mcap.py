@@ -368,6 +368,8 @@ def test_no_max_bytes_is_one_segment(tmp_path: Path) -> None:
                       _frame(i).SerializeToString())  # fmt: skip
         seg.close()
         assert len(seg.segments()) == 1
+    with pytest.raises(ValueError, match=">= 0"):  # --segment-mb -1: refused, not a file a message
+        SegmentedRecorder(tmp_path / "neg", RUN, max_bytes=-1)
 
 
 def test_segmented_recorder_numbering_never_overwrites(tmp_path: Path) -> None:

@@ -444,6 +444,10 @@ class SegmentedRecorder:
         0: never)."""
         if not _RUN_ID.match(run_id) or run_id in {".", ".."}:
             raise ValueError(f"run id {run_id!r} is not a valid folder name")
+        if max_bytes is not None and max_bytes < 0:
+            raise ValueError(
+                f"a segment's size bound must be >= 0 bytes (0: none), got {max_bytes}"
+            )
         recorder_kwargs.pop("overwrite", None)
         self.run_id = run_id
         self.max_bytes = max_bytes or None
