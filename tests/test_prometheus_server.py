@@ -50,6 +50,8 @@ def _query(client: httpx.Client, expr: str) -> dict[str, float]:
         resp = client.get("/api/v1/query", params={"query": expr})
     except httpx.TransportError:  # not listening yet
         return {}
+    if resp.status_code == 503:  # listening, still starting ("Service Unavailable", not JSON)
+        return {}
     body = resp.json()
     assert body["status"] == "success", body
     return {r["metric"].get("job", ""): float(r["value"][1]) for r in body["data"]["result"]}
