@@ -391,6 +391,95 @@ def bench_suite(cfg, worlds: list, *, max_steps: int, eval_episodes: int = 200,
     }
 
 
+def load_sweep(path) -> dict[str, Any]:
+    """A sweep file: ``config`` (the base config file), ``worlds`` (world files), ``seeds``,
+    ``max_steps``, ``eval_episodes`` and ``variants``: name -> dotted-key overrides (``{}`` is the
+    base itself). Every variant is checked as a config before anything runs."""
+    from pathlib import Path
+
+    from dagcraft.config import load_config
+    from dagcraft.yamlpos import ConfigError, load_file
+
+    doc = load_file(path)
+    data = doc.data if isinstance(doc.data, dict) else {}
+    allowed = {"config", "worlds", "seeds", "max_steps", "eval_episodes", "variants"}
+    for key in data:
+        if key not in allowed:
+            raise doc.error((key,), f"unknown key (allowed: {', '.join(sorted(allowed))})")
+    for key in ("config", "worlds", "variants"):
+        if key not in data:
+            raise doc.error((), f"missing key '{key}'")
+    if not isinstance(data["variants"], dict) or not data["variants"]:
+        raise doc.error(("variants",), "expected a mapping of name -> {dotted.key: value}")
+    if not isinstance(data["worlds"], list) or not data["worlds"]:
+        raise doc.error(("worlds",), "expected a list of world files")
+    sweep = {"config": str(data["config"]), "worlds": [str(w) for w in data["worlds"]],
+             "seeds": int(data.get("seeds", 1)), "max_steps": int(data.get("max_steps", 2_000_000)),
+             "eval_episodes": int(data.get("eval_episodes", 200)), "variants": {}}  # fmt: skip
+    for name, overrides in data["variants"].items():
+        if overrides is not None and not isinstance(overrides, dict):
+            raise doc.error(("variants", name), "expected a mapping {dotted.key: value}")
+        try:
+            load_config(sweep["config"], overrides or {})
+        except ConfigError as exc:
+            raise doc.error(("variants", name), str(exc)) from None
+        sweep["variants"][str(name)] = dict(overrides or {})
+    for w in sweep["worlds"]:
+        if not Path(w).is_file():
+            raise doc.error(("worlds",), f"no such world file: {w}")
+    return sweep
+
+
+def bench_sweep(sweep: dict[str, Any], *, run_dir: str | None = None, log_rows=None) -> dict:
+    """Every variant of a sweep (:func:`load_sweep`) on every world and seed, as
+    :func:`bench_train` runs (no profile). A variant's score is the mean over its runs of the
+    steps to 90% goal, a run that never got there counted at ``max_steps`` (so the score is a
+    lower bound where ``goal90_reached`` < runs); ``vs_first`` is the score over the first
+    variant's (below 1: fewer env steps)."""
+    import dataclasses
+    from pathlib import Path
+
+    from dagcraft.config import load_config
+    from dagcraft.world import load_world
+
+    rows, cap = [], sweep["max_steps"]
+    for name, overrides in sweep["variants"].items():
+        base = load_config(sweep["config"], overrides)
+        for world in sweep["worlds"]:
+            spec = load_world(world)
+            for seed in range(sweep["seeds"]):
+                out = Path(run_dir or "runs/bench_sweep") / f"{name}-{spec.name}-s{seed}"
+                cfg = dataclasses.replace(base, world=str(world), seed=seed, run_dir=str(out))
+                r = bench_train(cfg, max_steps=cap, eval_episodes=sweep["eval_episodes"],
+                                profile=False)  # fmt: skip
+                row = {"variant": name, "world": spec.name, "seed": seed,
+                       **{k: r.get(k) for k in ("steps_to_first_goal", "steps_to_goal90",
+                          "goal_eval_rate", "env_steps", "updates", "kl_early_stops", "wall_s",
+                          "env_steps_per_s")}}  # fmt: skip
+                rows.append(row)
+                if log_rows is not None:
+                    log_rows(row)
+    variants = []
+    for name, overrides in sweep["variants"].items():
+        mine = [r for r in rows if r["variant"] == name]
+        to90 = [r["steps_to_goal90"] if r["steps_to_goal90"] is not None else cap for r in mine]
+        evals = [r["goal_eval_rate"] for r in mine if r["goal_eval_rate"] is not None]
+        variants.append({
+            "variant": name, "overrides": overrides, "runs": len(mine),
+            "goal90_reached": sum(r["steps_to_goal90"] is not None for r in mine),
+            "score_steps_to_goal90": round(float(np.mean(to90))),
+            "worst_steps_to_goal90": max(to90),
+            "mean_goal_eval_rate": round(float(np.mean(evals)), 3) if evals else None,
+            "wall_s": round(sum(r["wall_s"] for r in mine), 1),
+        })  # fmt: skip
+    first = variants[0]["score_steps_to_goal90"]
+    for v in variants:
+        v["vs_first"] = round(v["score_steps_to_goal90"] / first, 3)
+    return {"benchmark": "sweep", "config": sweep["config"], "worlds": sweep["worlds"],
+            "seeds": sweep["seeds"], "max_steps": cap, "variants": variants, "runs": rows,
+            "machine": machine(), "cpu_flags": cpu_flags()}  # fmt: skip
+
+
 def summarize_seeds(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Mean / min / max of the headline numbers over seeds (None where a run never got there)."""
     keys = ["steps_to_first_goal", "steps_to_goal90", "goal_eval_rate", "wall_s", "env_steps_per_s"]

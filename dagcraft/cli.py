@@ -53,6 +53,18 @@ def _print(result: dict, as_json: bool, *, table: bool = False) -> None:
         print(json.dumps(result, indent=2))
 
 
+def _set_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set",
+                   help="override a config key (dotted, e.g. ppo.lr=1e-3); repeatable")  # fmt: skip
+
+
+def _load_config(args: argparse.Namespace):
+    """``args.config`` with ``--set`` overrides on top."""
+    from dagcraft.config import load_config, parse_override
+
+    return load_config(args.config, dict(parse_override(s) for s in getattr(args, "set", [])))
+
+
 def _overrides(cfg, args):
     if getattr(args, "run_dir", None) is not None:
         cfg.run_dir = str(args.run_dir)
@@ -200,16 +212,16 @@ def _train_args(p: argparse.ArgumentParser) -> None:
                    help="collect the next rollout during the update (policy lag 1, a core "
                         "each, as the services run); measured slower than in turn on a 2-core "
                         "host where the update dominates (docs/benchmarks.md)")  # fmt: skip
+    _set_arg(p)
     _tensorboard_arg(p)
 
 
 def _train(args: argparse.Namespace) -> int:
-    from dagcraft.config import load_config
     from dagcraft.train import train
     from dagcraft.transport import RecordingSink
     from dagcraft.world import load_world
 
-    cfg = _overrides(load_config(args.config), args)
+    cfg = _overrides(_load_config(args), args)
     if args.total_steps is not None:
         cfg.total_steps = args.total_steps
     sinks = []
@@ -443,14 +455,18 @@ def _bench_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--record", action="store_true",
                    help="in process: record the messages (not rollouts, frames, policy weights) to "
                         "RUN_DIR/seedN/segment-NNN.mcap, for the dashboard and `dagcraft report`")  # fmt: skip
+    _set_arg(p)
     _json_arg(p)
 
 
 def _bench_train(args: argparse.Namespace) -> int:
     from dagcraft.bench import bench_services, bench_train, summarize_seeds
-    from dagcraft.config import load_config
 
-    base = _overrides(load_config(args.config), args)
+    base = _overrides(_load_config(args), args)
+    if args.mode == "services" and args.set:
+        log.error("--set works in process only: the services read --config themselves "
+                  "(write the overrides into a config file)")  # fmt: skip
+        return 2
     if args.mode == "services":
         result = bench_services(base, max_steps=args.max_steps, sim_workers=args.sim_workers,
                                 config_path=str(args.config))  # fmt: skip
@@ -494,14 +510,14 @@ def _bench_suite_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-episodes", type=int, default=200)
     p.add_argument("--run-dir", type=Path, default=None)
     p.add_argument("--out", type=Path, default=None, help="also write the JSON result here")
+    _set_arg(p)
     _json_arg(p)
 
 
 def _bench_suite(args: argparse.Namespace) -> int:
     from dagcraft.bench import bench_suite, world_files
-    from dagcraft.config import load_config
 
-    cfg = load_config(args.config)
+    cfg = _load_config(args)
     if args.backend is not None:
         cfg.commander.backend = args.backend
         cfg.validate()
@@ -640,6 +656,72 @@ def _bench_chaos_args(p: argparse.ArgumentParser) -> None:
     _json_arg(p)
 
 
+def _bench_sweep_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sweep", type=Path, help="a sweep file (configs/sweeps/*.yaml)")
+    p.add_argument("--seeds", type=int, default=None, help="override the file's seeds")
+    p.add_argument("--max-steps", type=int, default=None, help="override the file's max_steps")
+    p.add_argument("--worlds", type=Path, nargs="+", default=None,
+                   help="override the file's worlds (world files)")  # fmt: skip
+    p.add_argument("--only", default=None,
+                   help="comma-separated variant names to run (the first listed is the baseline)")  # fmt: skip
+    p.add_argument("--run-dir", type=Path, default=None)
+    p.add_argument("--out", type=Path, default=None,
+                   help="write the JSON result here (and each run as a line of OUT.jsonl as it ends)")  # fmt: skip
+    _json_arg(p)
+
+
+def _bench_sweep(args: argparse.Namespace) -> int:
+    from dagcraft.bench import bench_sweep, load_sweep
+
+    sweep = load_sweep(args.sweep)
+    if args.seeds is not None:
+        sweep["seeds"] = args.seeds
+    if args.max_steps is not None:
+        sweep["max_steps"] = args.max_steps
+    if args.worlds is not None:
+        missing = [str(w) for w in args.worlds if not w.is_file()]
+        if missing:
+            log.error("--worlds: no such world file: %s", ", ".join(missing))
+            return 2
+        sweep["worlds"] = [str(w) for w in args.worlds]
+    if args.only:
+        names = [n.strip() for n in args.only.split(",") if n.strip()]
+        unknown = [n for n in names if n not in sweep["variants"]]
+        if unknown:
+            log.error("--only: no variant %s in %s (it has: %s)", ", ".join(unknown), args.sweep,
+                      ", ".join(sweep["variants"]))  # fmt: skip
+            return 2
+        sweep["variants"] = {n: sweep["variants"][n] for n in names}
+    lines = args.out.with_suffix(".jsonl") if args.out else None
+    if lines is not None:
+        lines.parent.mkdir(parents=True, exist_ok=True)
+        lines.write_text("")
+
+    def log_row(row: dict) -> None:
+        log.info("%s on %s seed %d: 90%% goal %s, fresh-episode goal %s, %.0f s", row["variant"],
+                 row["world"], row["seed"], row["steps_to_goal90"], row["goal_eval_rate"],
+                 row["wall_s"])  # fmt: skip
+        if lines is not None:
+            with lines.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+
+    result = bench_sweep(sweep, run_dir=str(args.run_dir) if args.run_dir else None,
+                         log_rows=log_row)  # fmt: skip
+    if args.out is not None:
+        args.out.write_text(json.dumps(result, indent=2) + "\n")
+    if args.json:
+        _print(result, True)
+    else:
+        print(f"{'variant':24s} {'runs':>4s} {'90% reached':>11s} {'mean steps to 90%':>18s} "
+              f"{'vs first':>8s} {'fresh goal':>10s} {'wall s':>7s}")  # fmt: skip
+        for v in result["variants"]:
+            print(f"{v['variant']:24s} {v['runs']:4d} {v['goal90_reached']:11d} "
+                  f"{v['score_steps_to_goal90']:18,d} {v['vs_first']:8.3f} "
+                  f"{v['mean_goal_eval_rate'] if v['mean_goal_eval_rate'] is not None else '-':>10} "
+                  f"{v['wall_s']:7.0f}")  # fmt: skip
+    return 0
+
+
 def _bench_chaos(args: argparse.Namespace) -> int:
     from dagcraft.chaos import run_from_args
 
@@ -688,6 +770,8 @@ COMMANDS: tuple[Command, ...] = (
                 _bench_train_args, _bench_train),
         Command("suite", "a config on every world of a suite: first goal, 90%% goal, fresh episodes",
                 _bench_suite_args, _bench_suite),
+        Command("sweep", "a config's variants (dotted-key overrides) on several worlds and seeds",
+                _bench_sweep_args, _bench_sweep),
         Command("commander", "LLM calls an HRL run needs (dedup + cache) and their latency",
                 _bench_commander_args, _bench_commander),
         Command("soak", "the service stack for N minutes: memory per process, messages lost",

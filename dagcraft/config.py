@@ -7,8 +7,10 @@ an unknown key in a config file is an error naming the file, line and key.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -387,9 +389,46 @@ def parse_config(doc: Located) -> TrainConfig:
     return cfg
 
 
-def load_config(path: str | Path) -> TrainConfig:
-    """Load a training config YAML; errors name the file, line and key."""
-    return parse_config(load_file(path))
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"ppo.lr=1e-3"`` -> ``("ppo.lr", 0.001)``: a dotted key and a YAML value (``1e-3``,
+    which YAML 1.1 reads as a string, is read as the number a user means)."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. ppo.lr=1e-3")
+    try:
+        value = load_text(raw, source=f"--set {key}").data if raw.strip() else None
+    except ConfigError as exc:
+        raise ConfigError(f"--set {text!r}: {exc}") from None
+    if isinstance(value, str) and re.fullmatch(r"[-+]?[0-9.]+[eE][-+]?[0-9]+", value):
+        with contextlib.suppress(ValueError):  # "1.2.3e4" stays a string (and is refused)
+            value = float(value)
+    return key.strip(), value
+
+
+def apply_overrides(doc: Located, overrides: dict[str, Any] | None) -> Located:
+    """Set dotted keys (``{"ppo.lr": 1e-3}``) in a parsed config document before it is typed
+    and checked, so an override gets the checks a key in the file gets (an unknown key or a
+    wrong type is an error naming the key)."""
+    for key, value in (overrides or {}).items():
+        parts = key.split(".")
+        if doc.data is None:
+            doc = dataclasses.replace(doc, data={})
+        node = doc.data
+        for i, part in enumerate(parts[:-1]):
+            if not isinstance(node.get(part, {}), dict):
+                raise ConfigError(f"--set {key}: {'.'.join(parts[: i + 1])} is not a section")
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+        doc.lines[tuple(parts)] = None  # an error names the key, not a line of the file
+    if overrides:
+        doc = dataclasses.replace(doc, source=f"{doc.source} (with overrides)")
+    return doc
+
+
+def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """Load a training config YAML, with dotted-key ``overrides`` on top (``dagcraft train
+    --set ppo.lr=1e-3``, sweeps); errors name the file, line and key."""
+    return parse_config(apply_overrides(load_file(path), overrides))
 
 
 def config_from_text(text: str, source: str = "<string>") -> TrainConfig:
