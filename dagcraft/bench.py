@@ -452,7 +452,7 @@ def bench_sweep(sweep: dict[str, Any], *, run_dir: str | None = None, log_rows=N
                 cfg = dataclasses.replace(base, world=str(world), seed=seed, run_dir=str(out))
                 r = bench_train(cfg, max_steps=cap, eval_episodes=sweep["eval_episodes"],
                                 profile=False)  # fmt: skip
-                row = {"variant": name, "world": spec.name, "seed": seed,
+                row = {"variant": name, "world": spec.name, "file": str(world), "seed": seed,
                        **{k: r.get(k) for k in ("steps_to_first_goal", "steps_to_goal90",
                           "goal_eval_rate", "env_steps", "updates", "kl_early_stops", "wall_s",
                           "env_steps_per_s")}}  # fmt: skip

@@ -95,7 +95,7 @@ def test_the_sweep_command_writes_its_runs_as_they_end_and_the_result(tmp_path, 
     assert main(["bench", "sweep", str(path), "--only", "nope"]) == 2
 
 
-@pytest.mark.parametrize("name", ["hrl_fast"])
+@pytest.mark.parametrize("name", ["hrl_fast", "mixing_fast"])
 def test_the_committed_sweeps_load_and_start_from_the_table_7_config(name, monkeypatch):
     monkeypatch.chdir(ROOT)  # a sweep's paths are relative to the repository root, as run
     sweep = load_sweep(ROOT / "configs" / "sweeps" / f"{name}.yaml")

@@ -22,5 +22,8 @@ variants:
   s64_mb8: {num_steps: 64, ppo.num_minibatches: 8}
   s64_mb8_lam: {num_steps: 64, ppo.num_minibatches: 8, mixing.lambda_decay_updates: 1000}
   s64_ep8: {num_steps: 64, ppo.num_epochs: 8}
+  # the HRL sweep's choice (configs/hrl_fast.yaml), with and without lambda's schedule kept
+  e64_mb8: {num_envs: 64, ppo.num_minibatches: 8}
+  e64_mb8_lam: {num_envs: 64, ppo.num_minibatches: 8, mixing.lambda_decay_updates: 1000}
   pbrs0.1: {mixing.pbrs_scale: 0.1}
   pbrs0.025: {mixing.pbrs_scale: 0.025}
