@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: run test test-slow test-compose image base-image prometheus-image lint format proto bench install clean
+.PHONY: run test test-slow test-compose image base-image prometheus-image lint format proto bench sweep install clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -67,6 +67,12 @@ bench: install
 	taskset -c 0 $(BIN)/dagcraft bench sim --envs 1024 --seconds 5 --json
 	$(BIN)/dagcraft bench train --config configs/hrl_oracle.yaml --seeds 3 --max-steps 10000000 --json
 	$(BIN)/dagcraft bench train --config configs/hrl_oracle.yaml --mode services --max-steps 2000000 --json
+
+## the sweeps behind configs/hrl_fast.yaml and mixing_fast.yaml: every variant on all 4 worlds
+## (~1 h each on 2 cores; docs/benchmarks.md ran them in stages with --only and --worlds)
+sweep: install
+	$(BIN)/dagcraft bench sweep configs/sweeps/hrl_fast.yaml --out runs/sweep/hrl_fast.json
+	$(BIN)/dagcraft bench sweep configs/sweeps/mixing_fast.yaml --out runs/sweep/mixing_fast.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache .hypothesis

@@ -366,16 +366,18 @@ def test_close_flushes_what_the_bus_published(router: Router, sub: Bus, monkeypa
     assert loud.flush() is False  # closed
 
 
-def _stalled_subscriber_run(router_extra: dict | None, settle_s: float) -> tuple[int, int]:
-    """A raw subscriber whose callback stalls 3 s at the 50th of a stream of reliable 100 KB
-    messages (200/s for 5 s); returns (published, received)."""
+def _stalled_subscriber_run(
+    router_extra: dict | None, settle_s: float, stall_s: float = 3.0
+) -> tuple[int, int]:
+    """A raw subscriber whose callback stalls ``stall_s`` at the 50th of a stream of reliable
+    100 KB messages (200/s for 5 s); returns (published, received)."""
     got, stalled = [0], threading.Event()
 
     def slow(key: str, *_: object) -> None:
         got[0] += 1
         if got[0] == 50 and not stalled.is_set():
             stalled.set()
-            time.sleep(3.0)
+            time.sleep(stall_s)
 
     big = pb.PolicyWeights(tensors=[pack_array("w", np.zeros(25_000, np.float32))])
     key = topics.POLICY.key(RUN)
@@ -403,7 +405,9 @@ def test_a_stalled_subscriber_slows_the_publisher_and_loses_nothing() -> None:
 
     assert BLOCK_WAIT_S >= 10
     short = {"transport/link/tx/queue/congestion_control/block/wait_before_close": 1_000_000}
-    sent, got = _stalled_subscriber_run(short, settle_s=3.0)
+    # the control stalls 4.5 s, not 3: one `make test` (2026-12-21) lost nothing with a 3 s
+    # stall, likely because socket buffers took in enough of it that the queue stayed full < 1 s
+    sent, got = _stalled_subscriber_run(short, settle_s=3.0, stall_s=4.5)
     assert got < sent, "with a 1 s wait the router should have closed the stalled link"
     sent, got = _stalled_subscriber_run(None, settle_s=10.0)
     assert got == sent
