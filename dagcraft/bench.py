@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import time
@@ -201,7 +202,6 @@ def bench_train(
     (e.g. a ``RecordingSink``: ``bench train --record``)."""
     import collections
     import copy
-    import dataclasses
 
     from dagcraft.train import evaluate, train
     from dagcraft.transport import Tap
@@ -333,7 +333,6 @@ def bench_suite(cfg, worlds: list, *, max_steps: int, eval_episodes: int = 200,
     """``cfg`` trained on every world of ``worlds`` (files), ``seeds`` seeds each, as
     :func:`bench_train` does: until ``goal_rate`` of the last 1,000 episodes reached the goal or
     ``max_steps``; then ``eval_episodes`` fresh episodes. One row per world and seed, a summary."""
-    import dataclasses
     import logging
     from pathlib import Path
 
@@ -391,42 +390,65 @@ def bench_suite(cfg, worlds: list, *, max_steps: int, eval_episodes: int = 200,
     }
 
 
-def load_sweep(path) -> dict[str, Any]:
-    """A sweep file: ``config`` (the base config file), ``worlds`` (world files), ``seeds``,
-    ``max_steps``, ``eval_episodes`` and ``variants``: name -> dotted-key overrides (``{}`` is the
-    base itself). Every variant is checked as a config before anything runs."""
+@dataclasses.dataclass
+class SweepFile:
+    """A sweep file (configs/sweeps/*.yaml), typed and checked like a config file."""
+
+    config: str
+    """The base config file; every variant is it plus the variant's overrides."""
+    worlds: list[str]
+    """World files; every variant runs on each."""
+    variants: dict[str, Any]
+    """Name -> dotted-key overrides (``{}``: the base itself); the first is the baseline."""
+    seeds: int = 1
+    """Seeds 0..N-1 on every world."""
+    max_steps: int = 2_000_000
+    """The env-step cap of a run (a run that never reaches 90% goal is scored at it)."""
+    eval_episodes: int = 200
+    """Fresh episodes after each run."""
+
+
+def load_sweep(path, *, worlds: Sequence | None = None, seeds: int | None = None,
+               max_steps: int | None = None, only: Sequence[str] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Read a sweep file (:class:`SweepFile`), with the command line's overrides on top
+    (``worlds``, ``seeds``, ``max_steps``; ``only``: these variants, in this order). Every
+    variant is checked as a config and every world file must exist before anything runs; any
+    problem is a ConfigError naming the key."""
     from pathlib import Path
 
     from dagcraft.config import load_config
-    from dagcraft.yamlpos import ConfigError, load_file
+    from dagcraft.yamlpos import ConfigError, build_dataclass, load_file
 
     doc = load_file(path)
-    data = doc.data if isinstance(doc.data, dict) else {}
-    allowed = {"config", "worlds", "seeds", "max_steps", "eval_episodes", "variants"}
-    for key in data:
-        if key not in allowed:
-            raise doc.error((key,), f"unknown key (allowed: {', '.join(sorted(allowed))})")
-    for key in ("config", "worlds", "variants"):
-        if key not in data:
-            raise doc.error((), f"missing key '{key}'")
-    if not isinstance(data["variants"], dict) or not data["variants"]:
-        raise doc.error(("variants",), "expected a mapping of name -> {dotted.key: value}")
-    if not isinstance(data["worlds"], list) or not data["worlds"]:
-        raise doc.error(("worlds",), "expected a list of world files")
-    sweep = {"config": str(data["config"]), "worlds": [str(w) for w in data["worlds"]],
-             "seeds": int(data.get("seeds", 1)), "max_steps": int(data.get("max_steps", 2_000_000)),
-             "eval_episodes": int(data.get("eval_episodes", 200)), "variants": {}}  # fmt: skip
-    for name, overrides in data["variants"].items():
-        if overrides is not None and not isinstance(overrides, dict):
-            raise doc.error(("variants", name), "expected a mapping {dotted.key: value}")
-        try:
-            load_config(sweep["config"], overrides or {})
-        except ConfigError as exc:
-            raise doc.error(("variants", name), str(exc)) from None
-        sweep["variants"][str(name)] = dict(overrides or {})
+    spec = build_dataclass(doc, SweepFile)
+    sweep = dataclasses.asdict(spec)
+    for key, value in (("worlds", worlds), ("seeds", seeds), ("max_steps", max_steps)):
+        if value is not None:
+            sweep[key] = [str(w) for w in value] if key == "worlds" else value
+    if only:
+        unknown = [n for n in only if n not in spec.variants]
+        if unknown:
+            raise doc.error(("variants",), f"no variant {', '.join(unknown)} "
+                            f"(the file has: {', '.join(spec.variants)})")  # fmt: skip
+        sweep["variants"] = {n: spec.variants[n] for n in only}
+    checks = [(sweep["worlds"], "worlds", "expected at least one world file"),
+              (sweep["variants"], "variants", "expected at least one variant"),
+              (sweep["seeds"] >= 1, "seeds", "must be >= 1"),
+              (sweep["max_steps"] >= 1, "max_steps", "must be >= 1")]  # fmt: skip
+    for ok, key, msg in checks:
+        if not ok:
+            raise doc.error((key,), msg)
     for w in sweep["worlds"]:
         if not Path(w).is_file():
             raise doc.error(("worlds",), f"no such world file: {w}")
+    for name, overrides in sweep["variants"].items():
+        if overrides is not None and not isinstance(overrides, dict):
+            raise doc.error(("variants", name), "expected a mapping {dotted.key: value}")
+        sweep["variants"][name] = dict(overrides or {})
+        try:
+            load_config(sweep["config"], sweep["variants"][name])
+        except ConfigError as exc:
+            raise doc.error(("variants", name), str(exc)) from None
     return sweep
 
 
@@ -436,7 +458,6 @@ def bench_sweep(sweep: dict[str, Any], *, run_dir: str | None = None, log_rows=N
     steps to 90% goal, a run that never got there counted at ``max_steps`` (so the score is a
     lower bound where ``goal90_reached`` < runs); ``vs_first`` is the score over the first
     variant's (below 1: fewer env steps)."""
-    import dataclasses
     from pathlib import Path
 
     from dagcraft.config import load_config
@@ -497,7 +518,6 @@ def bench_services(
 ) -> dict[str, Any]:
     """In-process vs services (OS processes over Zenoh) on the same config, one after the other
     in one run: env-steps/s of each measured over the updates after the first two (warm-up)."""
-    import dataclasses
     import json as _json
     import tempfile
     from pathlib import Path

@@ -673,25 +673,9 @@ def _bench_sweep_args(p: argparse.ArgumentParser) -> None:
 def _bench_sweep(args: argparse.Namespace) -> int:
     from dagcraft.bench import bench_sweep, load_sweep
 
-    sweep = load_sweep(args.sweep)
-    if args.seeds is not None:
-        sweep["seeds"] = args.seeds
-    if args.max_steps is not None:
-        sweep["max_steps"] = args.max_steps
-    if args.worlds is not None:
-        missing = [str(w) for w in args.worlds if not w.is_file()]
-        if missing:
-            log.error("--worlds: no such world file: %s", ", ".join(missing))
-            return 2
-        sweep["worlds"] = [str(w) for w in args.worlds]
-    if args.only:
-        names = [n.strip() for n in args.only.split(",") if n.strip()]
-        unknown = [n for n in names if n not in sweep["variants"]]
-        if unknown:
-            log.error("--only: no variant %s in %s (it has: %s)", ", ".join(unknown), args.sweep,
-                      ", ".join(sweep["variants"]))  # fmt: skip
-            return 2
-        sweep["variants"] = {n: sweep["variants"][n] for n in names}
+    only = [n.strip() for n in args.only.split(",") if n.strip()] if args.only else None
+    sweep = load_sweep(args.sweep, worlds=args.worlds, seeds=args.seeds,
+                       max_steps=args.max_steps, only=only)  # fmt: skip
     lines = args.out.with_suffix(".jsonl") if args.out else None
     if lines is not None:
         lines.parent.mkdir(parents=True, exist_ok=True)

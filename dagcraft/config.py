@@ -409,10 +409,12 @@ def apply_overrides(doc: Located, overrides: dict[str, Any] | None) -> Located:
     """Set dotted keys (``{"ppo.lr": 1e-3}``) in a parsed config document before it is typed
     and checked, so an override gets the checks a key in the file gets (an unknown key or a
     wrong type is an error naming the key)."""
+    if overrides and doc.data is None:  # an empty file: the defaults, then the overrides
+        doc = dataclasses.replace(doc, data={})
+    if not isinstance(doc.data, dict):
+        return doc  # parse_config says the file is not a mapping
     for key, value in (overrides or {}).items():
         parts = key.split(".")
-        if doc.data is None:
-            doc = dataclasses.replace(doc, data={})
         node = doc.data
         for i, part in enumerate(parts[:-1]):
             if not isinstance(node.get(part, {}), dict):

@@ -83,6 +83,36 @@ def test_a_sweep_file_with_a_bad_variant_is_refused_before_anything_runs(tmp_pat
         load_sweep(path)
 
 
+@pytest.mark.parametrize(("edit", "named"), [
+    (("seeds: 1", "seeds: many"), "seeds: expected an integer"),
+    (("seeds: 1", "seeds: 0"), "seeds: must be >= 1"),
+    (("seeds: 1", "sedes: 1"), "sedes: unknown key"),
+    (("worlds: [", "worldz: ["), "worldz: unknown key"),
+])  # fmt: skip
+def test_a_bad_sweep_file_is_an_error_naming_its_key(tmp_path, edit, named):
+    path = _sweep_file(tmp_path, "  ok: {}\n")
+    path.write_text(path.read_text().replace(*edit))
+    with pytest.raises(ConfigError, match=named):
+        load_sweep(path)
+
+
+def test_the_command_lines_overrides_are_checked_like_the_files_keys(tmp_path):
+    path = _sweep_file(tmp_path, "  a: {}\n  b: {num_envs: 4}\n")
+    sweep = load_sweep(path, seeds=2, max_steps=99, only=["b", "a"])
+    assert (sweep["seeds"], sweep["max_steps"], list(sweep["variants"])) == (2, 99, ["b", "a"])
+    with pytest.raises(ConfigError, match="no variant c"):
+        load_sweep(path, only=["c"])
+    with pytest.raises(ConfigError, match="no such world file"):
+        load_sweep(path, worlds=[tmp_path / "nowhere.yaml"])
+
+
+def test_an_override_on_a_config_that_is_not_a_mapping_is_the_files_error(tmp_path):
+    bad = tmp_path / "list.yaml"
+    bad.write_text("- 1\n- 2\n")
+    with pytest.raises(ConfigError, match="expected a mapping"):
+        load_config(bad, {"ppo.lr": 0.001})
+
+
 def test_the_sweep_command_writes_its_runs_as_they_end_and_the_result(tmp_path, capsys):
     path = _sweep_file(tmp_path, "  small: {num_envs: 4, num_steps: 16}\n  other: {}\n")
     out = tmp_path / "out" / "sweep.json"
