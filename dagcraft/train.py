@@ -11,6 +11,7 @@ uses one torch thread, so the run equals ``dagcraft up --deterministic`` update 
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import threading
@@ -75,7 +76,8 @@ class Trainer:
         return self.learner_driver.tracker
 
     @property
-    def history(self) -> list[dict]:
+    def history(self) -> collections.deque[dict]:
+        """Every update's stats, in order (in process the history is not bounded)."""
         return self.learner_driver.history
 
     @property

@@ -42,7 +42,7 @@ class LearnerDriver:
     def __init__(self, spec: WorldSpec, cfg: TrainConfig, out, *, workers: int = 1,
                  run_dir: str | Path, tensorboard: str | Path | None = None,
                  republish_s: float = 2.0, extra_state: Callable[[], dict] | None = None,
-                 counters: dict | None = None):  # fmt: skip
+                 counters: dict | None = None, history_limit: int | None = None):  # fmt: skip
         self.spec, self.cfg, self.out = spec, cfg, out
         self.name = "learner"
         self.workers = workers
@@ -55,7 +55,9 @@ class LearnerDriver:
         self.tracker = EpisodeTracker(spec, cfg.stats_window)
         self.env_steps = 0
         self.wall_s = 0.0
-        self.history: list[dict] = []
+        # every update's stats (~4.4 KB each): all of them in process, where the caller reads
+        # the run's history at the end; the last ``history_limit`` in a long-running service
+        self.history: collections.deque[dict] = collections.deque(maxlen=history_limit)
         self.incarnation = secrets.randbits(63)
         self.inbox: dict[int, collections.deque[Rollout]] = {
             w: collections.deque() for w in range(workers)

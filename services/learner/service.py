@@ -24,6 +24,10 @@ from dagcraft.world import load_world
 
 log = logging.getLogger("dagcraft.learner")
 
+#: Updates whose stats the service keeps in memory (they are in stats.jsonl and on the STATS
+#: topic): an unbounded history grew the learner ~31 MiB an hour (docs/reliability.md).
+HISTORY_LIMIT = 100
+
 
 def learner_threads(cfg: ServiceConfig) -> int:
     """``--learner-threads``, else the cores left after one per sim worker (1 when
@@ -41,7 +45,8 @@ class LearnerService(Service):
         torch.set_num_threads(learner_threads(cfg))
         bus = ZenohTransport(ctx, spec)
         self.driver = d = LearnerDriver(spec, tc, bus, workers=cfg.sim_workers, run_dir=cfg.directory,
-                                        tensorboard=cfg.tensorboard, counters=ctx.counters)  # fmt: skip
+                                        tensorboard=cfg.tensorboard, counters=ctx.counters,
+                                        history_limit=HISTORY_LIMIT)  # fmt: skip
         self.resume = cfg.resume
         connect(bus, learner=d)
 
