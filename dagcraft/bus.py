@@ -64,6 +64,7 @@ Usage::
 
 from __future__ import annotations
 
+import collections
 import copy
 import ipaddress
 import json
@@ -712,7 +713,13 @@ class Bus:
         self._logged: set[tuple[str, str]] = set()
         self._topics: dict[str, Topic | None] = {}
         self._flushes = 0
+        # (up, wall ns) of each router link opened or closed, in order, until read: a link that
+        # closes and reopens between two polls of routers() is still seen (router_events)
+        self._router_events: collections.deque[tuple[bool, int]] = collections.deque(maxlen=1024)
         self._session: zenoh.Session = _open(config, f"session ({name})")
+        self._transport_listener = self._session.info.declare_transport_events_listener(
+            self._on_transport
+        )
 
     # ----------------------------------------------------------------- opening
 
@@ -800,6 +807,19 @@ class Bus:
             return len(self._session.info.routers_zid())
         except zenoh.ZError:  # closing
             return 0
+
+    def _on_transport(self, event: zenoh.TransportEvent) -> None:
+        if event.transport.whatami == zenoh.WhatAmI.ROUTER:
+            self._router_events.append((event.kind == zenoh.SampleKind.PUT, time.time_ns()))
+
+    def router_events(self) -> list[tuple[bool, int]]:
+        """The router links opened (``True``) and closed (``False``) since the last call, with
+        the wall time (ns) Zenoh reported each, oldest first (the last 1,024 at most). A router
+        that restarts between two polls of :meth:`routers` shows here as a close, then an open."""
+        out = []
+        while self._router_events:
+            out.append(self._router_events.popleft())
+        return out
 
     # ----------------------------------------------------------------- publishing
 
@@ -1181,6 +1201,7 @@ class Bus:
             s.close()
         for key, (pub, _) in publishers:
             _undeclare(pub, f"publisher {key}")
+        _undeclare(self._transport_listener, "transport events listener")
         try:
             self._session.close()
         except zenoh.ZError as e:  # pragma: no cover

@@ -270,23 +270,21 @@ class ServiceContext:
 
     def check_router(self) -> None:
         """Each heartbeat: notice a router outage, its end (handlers get its span), and give up
-        once it lasts ``router_grace_s`` (exit code 3)."""
+        once it lasts ``router_grace_s`` (exit code 3). The bus's link events give each outage
+        the time Zenoh saw the link close and reopen, so a router that restarts between two
+        heartbeats is an outage too (a short one); polling the router count is the backstop."""
         if not self._watch_router or self.bus.closed:
             return
+        for up, ns in self.bus.router_events():
+            if not up and self._outage is None:
+                self._begin_outage(ns)
+            elif up and self._outage is not None:
+                self._end_outage(ns)
         up = self.bus.routers() > 0
         if not up and self._outage is None:
-            self._outage = (time.time_ns(), time.monotonic())
-            self.count("router_outages")
-            log.warning("%s: lost the Zenoh router (%s); what is published meanwhile is lost; "
-                        "reconnecting%s", self.name, self.cfg.connect,
-                        f", giving up after {self.cfg.router_grace_s:g} s"
-                        if self.cfg.router_grace_s > 0 else "")  # fmt: skip
+            self._begin_outage(time.time_ns())
         elif up and self._outage is not None:
-            (start_ns, t0), self._outage = self._outage, None
-            log.warning("%s: the Zenoh router is back after %.1f s", self.name,
-                        time.monotonic() - t0)  # fmt: skip
-            for handler in self.outage_handlers:
-                handler(start_ns, time.time_ns())
+            self._end_outage(time.time_ns())
         elif not up and 0 < self.cfg.router_grace_s <= time.monotonic() - self._outage[1]:
             log.error("%s: no Zenoh router at %s for %.0f s (--router-grace-s %g): giving up",
                       self.name, self.cfg.connect, time.monotonic() - self._outage[1],
@@ -294,6 +292,22 @@ class ServiceContext:
             self.exit_code = ROUTER_GONE
             self._watch_router = False
             self.stop.set()
+
+    def _begin_outage(self, start_ns: int) -> None:
+        ago_s = max(0.0, (time.time_ns() - start_ns) / 1e9)
+        self._outage = (start_ns, time.monotonic() - ago_s)
+        self.count("router_outages")
+        log.warning("%s: lost the Zenoh router (%s); what is published meanwhile is lost; "
+                    "reconnecting%s", self.name, self.cfg.connect,
+                    f", giving up after {self.cfg.router_grace_s:g} s"
+                    if self.cfg.router_grace_s > 0 else "")  # fmt: skip
+
+    def _end_outage(self, end_ns: int) -> None:
+        (start_ns, _), self._outage = self._outage, None
+        log.warning("%s: the Zenoh router is back after %.1f s", self.name,
+                    max(0, end_ns - start_ns) / 1e9)  # fmt: skip
+        for handler in self.outage_handlers:
+            handler(start_ns, end_ns)
 
     @property
     def outage(self) -> int | None:

@@ -233,3 +233,41 @@ def test_an_outage_is_a_noted_gap_and_a_router_that_stays_away_ends_the_service(
     th.join(15.0)
     router.stop()
     assert done.get("rc") == ROUTER_GONE
+
+
+def test_a_router_that_restarts_between_two_heartbeats_is_still_an_outage(tmp_path) -> None:
+    """Polling the router count once a heartbeat misses a router that is killed and back
+    before the next poll; the bus's link events do not: the outage handlers (the monitor's
+    recording-gap note) get the span Zenoh saw the link closed."""
+    from dagcraft.bus import Bus, free_port
+    from dagcraft.chaos import RouterProcess
+    from dagcraft.service import ServiceConfig, ServiceContext
+
+    router = RouterProcess(free_port())
+    router.start()
+    cfg = ServiceConfig(connect=router.endpoint, run_id="blip", run_dir=str(tmp_path),
+                        metrics_port=-1, router_grace_s=30.0)  # fmt: skip
+    bus = Bus.connect(router.endpoint, name="blip", timeout_s=5)
+    spans: list[tuple[int, int]] = []
+    try:
+        ctx = ServiceContext("blip", cfg, bus=bus)  # no heartbeat thread: checked by hand
+        ctx.outage_handlers.append(lambda start, end: spans.append((start, end)))
+        ctx.check_router()
+        assert spans == [] and ctx.outage is None
+        t_kill = time.time_ns()
+        router.kill()
+        router.start()
+        assert _wait(lambda: bus.routers() > 0, 15.0), "the bus never reconnected"
+        t_back = time.time_ns()
+        assert ctx.outage is None  # nothing polled during the outage
+        ctx.check_router()
+        assert len(spans) == 1, spans
+        start, end = spans[0]
+        assert t_kill - 10**8 <= start < end <= t_back + 10**8, (start, end, t_kill, t_back)
+        assert ctx.counters.get("router_outages") == 1
+        ctx.check_router()  # the same outage is not noted twice
+        assert len(spans) == 1
+        ctx.close()
+    finally:
+        bus.close()
+        router.stop()
