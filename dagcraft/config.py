@@ -29,6 +29,8 @@ EMA_MODES = ("per_update", "per_reply")
 """``mixing.ema_mode`` values."""
 KL_GUARDS = ("minibatch", "epoch_mean")
 """``ppo.kl_guard`` values."""
+KL_ESTIMATORS = ("k3", "k1")
+"""``ppo.kl_estimator`` values."""
 
 
 @dataclass(frozen=True)
@@ -161,6 +163,10 @@ class PPOConfig:
     estimate exceeds target_kl is not applied and the update ends there, mid-epoch) or
     'epoch_mean' (the mean over an epoch's minibatches, tested after the epoch: the behaviour
     before 2026-12-18). docs/decisions.md, MAPPO."""
+    kl_estimator: str = "k3"
+    """The approx-KL the guard reads (and ``approx_kl_*`` report): 'k3', CleanRL's
+    ``(ratio - 1) - log ratio`` (never negative, lower variance), or 'k1', Listing 5's
+    ``-log ratio`` (the thesis's; a minibatch's mean can be negative). docs/decisions.md."""
     norm_adv: bool = True
     """Normalize advantages per minibatch."""
     clip_vloss: bool = False
@@ -344,6 +350,8 @@ class TrainConfig:
             (self.ppo.bf16 in ("auto", "on", "off"), "ppo.bf16", "must be 'auto', 'on' or 'off'"),
             (self.ppo.kl_guard in KL_GUARDS, "ppo.kl_guard",
              f"must be 'minibatch' or 'epoch_mean', got {self.ppo.kl_guard!r}"),
+            (self.ppo.kl_estimator in KL_ESTIMATORS, "ppo.kl_estimator",
+             f"must be 'k3' or 'k1', got {self.ppo.kl_estimator!r}"),
             (self.hrl.staleness in ("fixed", "progress"), "hrl.staleness", "must be 'fixed' or 'progress'"),
             (self.commander.backend in ("oracle", "random", "fake", "none", "scripted", *LLM_BACKENDS),
              "commander.backend", f"unknown backend {self.commander.backend!r}"),

@@ -171,6 +171,35 @@ def test_kl_guard_is_validated():
     assert PPOConfig().kl_guard == "minibatch"  # Listing 5 (docs/decisions.md)
 
 
+def test_kl_estimators_are_listing_5s_k1_and_cleanrls_k3():
+    logratio = torch.tensor([[0.2, -0.1], [-0.3, 0.05]])
+    ratio = logratio.exp()
+    k1 = MAPPOLearner._approx_kl(ratio, logratio, estimator="k1")
+    k3 = MAPPOLearner._approx_kl(ratio, logratio, estimator="k3")
+    assert k1 == pytest.approx(float((-logratio).mean()))  # Listing 5: (-logratio).mean()
+    assert k3 == pytest.approx(float(((ratio - 1) - logratio).mean()))
+    assert k3 >= 0 and k1 != pytest.approx(k3)
+    # k1 of a minibatch can be negative (k3 never is): the two guards can stop differently
+    assert MAPPOLearner._approx_kl(torch.tensor([1.2]), torch.tensor([0.18]), estimator="k1") < 0
+    # paused rows weigh 0 in both
+    w = torch.tensor([1.0, 0.0])
+    assert MAPPOLearner._approx_kl(ratio, logratio, w, w.sum(), "k1") == pytest.approx(-0.05)
+
+
+def test_the_guard_reads_the_configured_estimator_on_a_real_update():
+    """The same update under k1 and k3: each reports its own estimator's minibatch values."""
+    out = {}
+    for est in ("k1", "k3"):
+        cfg = small_cfg(target_kl=None, num_epochs=2, lr=1e-2, bf16="off", kl_estimator=est)
+        learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+        out[est] = learner.update(collect(learner, cfg))
+    assert out["k3"]["approx_kl_mean"] > 0
+    assert out["k1"]["approx_kl_mean"] != pytest.approx(out["k3"]["approx_kl_mean"], rel=1e-3)
+    with pytest.raises(ValueError, match=r"ppo\.kl_estimator"):
+        MAPPOLearner(SPEC, PPOConfig(kl_estimator="k2"))
+    assert PPOConfig().kl_estimator == "k3"  # the documented choice (docs/decisions.md)
+
+
 def test_no_target_kl_runs_every_epoch():
     cfg = small_cfg(target_kl=None, num_epochs=4, lr=1e-2)
     learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)

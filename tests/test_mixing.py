@@ -676,8 +676,12 @@ def test_ema_mode_is_validated_and_named_in_the_error():
         config_from_text("mode: mixing\nmixing:\n  ema_mode: always\n")
     with pytest.raises(ConfigError, match=r"<string>:2: ppo\.kl_guard: .*minibatch.*epoch_mean"):
         config_from_text("ppo:\n  kl_guard: epoch\n")
-    cfg = config_from_text("mixing:\n  ema_mode: per_reply\nppo:\n  kl_guard: epoch_mean\n")
-    assert (cfg.mixing.ema_mode, cfg.ppo.kl_guard) == ("per_reply", "epoch_mean")
+    with pytest.raises(ConfigError, match=r"<string>:2: ppo\.kl_estimator: .*k3.*k1"):
+        config_from_text("ppo:\n  kl_estimator: k2\n")
+    cfg = config_from_text("mixing:\n  ema_mode: per_reply\nppo:\n  kl_guard: epoch_mean\n"
+                           "  kl_estimator: k1\n")  # fmt: skip
+    assert (cfg.mixing.ema_mode, cfg.ppo.kl_guard, cfg.ppo.kl_estimator) == (
+        "per_reply", "epoch_mean", "k1")  # fmt: skip
 
 
 def test_board_leaves_a_mastered_run_alone():

@@ -3,10 +3,10 @@
 ``MAPPOLearner.update(rollout)`` reads top to bottom like CleanRL's ppo.py: values of the
 whole rollout in one critic pass, GAE, flatten, epochs x shuffled minibatches of the clipped
 surrogate + value loss - entropy bonus, gradient clipping, and the target-KL guard of the
-thesis (Listing 5) on CleanRL's k3 estimator ``(ratio - 1) - log ratio``: with ``kl_guard:
-minibatch`` the first minibatch whose estimate exceeds ``target_kl`` is not applied and the
-update ends there (Listing 5's ``break``); with ``epoch_mean`` the remaining epochs are skipped
-once an epoch's mean estimate exceeds it. Either way the update counts one early stop. Paused
+thesis (Listing 5) on CleanRL's k3 estimator ``(ratio - 1) - log ratio`` (``kl_estimator: k1``:
+Listing 5's ``-log ratio``): with ``kl_guard: minibatch`` the first minibatch whose estimate
+exceeds ``target_kl`` is not applied and the update ends there (Listing 5's ``break``); with
+``epoch_mean`` the remaining epochs are skipped once an epoch's mean estimate exceeds it. Either way the update counts one early stop. Paused
 transitions (mask False) stay in the batch with weight 0 (every loss term and statistic is a
 mean over the real ones), so every update has the same tensor shapes (see :func:`minibatch_size`).
 """
@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dagcraft.config import KL_GUARDS, PPOConfig
+from dagcraft.config import KL_ESTIMATORS, KL_GUARDS, PPOConfig
 from dagcraft.layout import N_ACTIONS, obs_from_state
 from dagcraft.nets import Actor, Critic
 from dagcraft.rollout import Rollout
@@ -70,6 +70,9 @@ class MAPPOLearner:
             raise ValueError(
                 f"ppo.kl_guard must be one of {', '.join(KL_GUARDS)}, got {ppo.kl_guard!r}"
             )
+        if ppo.kl_estimator not in KL_ESTIMATORS:
+            raise ValueError(f"ppo.kl_estimator must be one of {', '.join(KL_ESTIMATORS)}, "
+                             f"got {ppo.kl_estimator!r}")  # fmt: skip
         self.spec, self.cfg, self.obs_mode = spec, ppo, obs_mode
         torch.manual_seed(seed)
         self.n_opt = len(spec.options)
@@ -148,7 +151,7 @@ class MAPPOLearner:
                 logratio = new_logp - m_logp
                 ratio = logratio.exp()
                 with torch.no_grad():
-                    epoch_kls.append(self._approx_kl(ratio, logratio, m_w, count))
+                    epoch_kls.append(self._approx_kl(ratio, logratio, m_w, count, cfg.kl_estimator))
                     clipped = ((ratio - 1.0).abs() > cfg.clip_eps).float()
                     clipfracs.append(_wmean(clipped, m_w, count).item())
                 if per_minibatch and epoch_kls[-1] > cfg.target_kl:
@@ -216,9 +219,12 @@ class MAPPOLearner:
         }
 
     @staticmethod
-    def _approx_kl(ratio: torch.Tensor, logratio: torch.Tensor, w=None, count=None) -> float:
-        """CleanRL's k3 estimate of KL(old || new) over a minibatch's real transitions (>= 0,
-        low variance)."""
+    def _approx_kl(ratio: torch.Tensor, logratio: torch.Tensor, w=None, count=None,
+                   estimator: str = "k3") -> float:  # fmt: skip
+        """An estimate of KL(old || new) over a minibatch's real transitions: CleanRL's k3
+        (``(ratio - 1) - log ratio``: >= 0, low variance) or Listing 5's k1 (``-log ratio``)."""
+        if estimator == "k1":
+            return _wmean(-logratio, w, count).item()
         return _wmean((ratio - 1) - logratio, w, count).item()
 
     # ---- weights and checkpoints ---------------------------------------------------------------
