@@ -184,6 +184,10 @@ class PPOConfig:
     'on', 'off', or 'auto' = on where the CPU has native bf16 (AVX512-BF16/AMX), ~1.3x faster updates."""
     torch_threads: int = 2
     """torch.set_num_threads for the learner."""
+    compile: bool = False
+    """torch.compile each minibatch's loss, forward and backward (TorchInductor: needs a C++
+    compiler at run time, which the images lack; the first update pays the compile). Off by
+    default; what it buys is measured in docs/benchmarks.md (issue 21)."""
 
 
 @dataclass

@@ -27,6 +27,8 @@ VARIANTS: dict[str, dict] = {
     "default": {},
     "tanh_torch": {"activation": "tanh_torch"},  # torch.tanh instead of the sigmoid form
     "bf16_off": {"bf16": "off"},
+    "compile": {"compile": True},  # torch.compile of the minibatch loss (needs a C++ compiler)
+    "compile_tanh_torch": {"compile": True, "activation": "tanh_torch"},  # Inductor's own tanh
 }
 
 
@@ -64,11 +66,13 @@ def main(argv: list[str] | None = None) -> dict:
     steps = sum(int(ro.real_steps()) for ro in rollouts)
 
     names = [v for v in args.variants.split(",") if v]
-    learners, refused = {}, {}
+    learners, refused, warmup = {}, {}, {}
     for name in names:
         try:
             learners[name] = _learner_with(trainer, VARIANTS[name])
-            learners[name].update(rollouts[0])  # warm-up: kernel caches of these shapes
+            t0 = time.perf_counter()
+            learners[name].update(rollouts[0])  # warm-up: kernel caches, the compile
+            warmup[name] = time.perf_counter() - t0
         except (RuntimeError, ValueError, TypeError) as exc:
             refused[name] = str(exc)
     seconds = {name: [] for name in learners}
@@ -90,6 +94,7 @@ def main(argv: list[str] | None = None) -> dict:
                 "update_only_env_steps_per_s": round(steps / min(s)),
                 "best_s": round(min(s), 4),
                 "all_s": [round(x, 4) for x in s],
+                "first_update_s": round(warmup[name], 2),  # with the compile, where there is one
                 **({"speedup_vs_" + base: round(min(seconds[base]) / min(s), 3)} if base else {}),
             }
             for name, s in seconds.items()

@@ -386,3 +386,50 @@ def test_tanh_torch_is_the_same_network_as_tanh():
     b.load_state_dict(a.state_dict())
     obs = torch.randn(512, 25)
     assert torch.allclose(a(obs), b(obs), atol=1e-5)
+
+
+def test_compile_without_a_cxx_compiler_is_an_error_naming_the_setting(monkeypatch):
+    monkeypatch.setenv("CXX", "no-such-cxx-compiler")
+    with pytest.raises(ValueError, match=r"ppo\.compile.*no-such-cxx-compiler"):
+        MAPPOLearner(SPEC, PPOConfig(compile=True))
+
+
+@pytest.mark.slow
+def test_the_compiled_loss_is_the_eager_loss():
+    """ppo.compile hands _minibatch_loss to torch.compile (TorchInductor, ~1 min to build
+    here): the same losses, ratio and gradients as eager on the same minibatch, fp32."""
+    cfg = small_cfg(bf16="off", num_minibatches=2)
+    eager = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    comp = MAPPOLearner(SPEC, dataclasses.replace(cfg.ppo, compile=True), seed=0)
+    comp.actor.load_state_dict(eager.actor.state_dict())
+    comp.critic.load_state_dict(eager.critic.state_dict())
+    ro = collect(eager, cfg)
+    t_len, n, a = ro.actions.shape
+    obs = obs_from_state(SPEC, ro.state[:t_len], ro.options[:t_len], "hrl")
+    crit = eager.critic_input(ro.state, ro.options)[:-1].reshape(t_len * n, -1)
+    rng = np.random.default_rng(0)
+    args = [
+        torch.from_numpy(obs.reshape(-1, a, obs.shape[-1])),
+        torch.from_numpy(ro.actions.reshape(-1, a).astype(np.int64)),
+        torch.from_numpy(ro.logp.reshape(-1, a)),
+        torch.from_numpy(rng.normal(size=(t_len * n, a)).astype(np.float32)),
+        torch.from_numpy(rng.normal(size=(t_len * n, a)).astype(np.float32)),
+        torch.from_numpy(rng.normal(size=(t_len * n, a)).astype(np.float32)),
+        torch.from_numpy(crit),
+    ]
+    for w in (None, torch.from_numpy((rng.random(t_len * n) > 0.3).astype(np.float32))):
+        grads = []
+        for learner in (eager, comp):
+            learner.optimizer.zero_grad(set_to_none=True)
+            out = learner._loss_fn(*args, w, None if w is None else w.sum())
+            out[0].backward()
+            grads.append([p.grad.clone() for p in learner.params])
+            if learner is eager:
+                ref = [t.detach() for t in out]
+            else:
+                for x, y in zip(out, ref, strict=True):
+                    torch.testing.assert_close(x.detach(), y, rtol=1e-4, atol=1e-5)
+        for g_e, g_c in zip(*grads, strict=True):
+            torch.testing.assert_close(g_c, g_e, rtol=1e-3, atol=1e-5)
+    stats = comp.update(ro)  # a whole update runs on the compiled loss
+    assert stats["epochs_run"] >= 1 and math.isfinite(stats["policy_loss"])

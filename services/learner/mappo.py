@@ -14,6 +14,7 @@ mean over the real ones), so every update has the same tensor shapes (see :func:
 from __future__ import annotations
 
 import os
+import shutil
 import time
 
 import numpy as np
@@ -55,6 +56,18 @@ def minibatch_size(size: int, num_minibatches: int) -> int:
     return max(1, size // num_minibatches)
 
 
+def compiled(fn):
+    """``torch.compile(fn)`` for ``ppo.compile`` (static shapes: the minibatch's shape is the
+    same every update). TorchInductor writes and builds C++ for the CPU, so it needs a C++
+    compiler at run time: without one this is a ValueError naming the setting, not a crash at
+    the first update."""
+    cxx = os.environ.get("CXX", "g++")
+    if shutil.which(cxx) is None:
+        raise ValueError(f"ppo.compile: true needs a C++ compiler at run time ({cxx!r} is not on "
+                         "PATH; set CXX, install g++, or leave ppo.compile false)")  # fmt: skip
+    return torch.compile(fn, dynamic=False)
+
+
 def _wmean(x: torch.Tensor, w: torch.Tensor | None, count: torch.Tensor | None) -> torch.Tensor:
     """Mean of ``x`` (rows first) over the rows whose weight ``w`` is 1 (``count`` of them);
     the plain mean when nothing is paused (``w`` None), so such runs are bit for bit as before."""
@@ -88,6 +101,9 @@ class MAPPOLearner:
         self.kl_early_stops = 0
         self._eye = np.eye(self.n_opt, dtype=np.float32)
         self.bf16 = ppo.bf16 == "on" or (ppo.bf16 == "auto" and native_bf16())
+        self._loss_fn = self._minibatch_loss
+        if ppo.compile:
+            self._loss_fn = compiled(self._minibatch_loss)
 
     @staticmethod
     def _autocast(enabled: bool):
@@ -144,12 +160,9 @@ class MAPPOLearner:
                 count = m_w.sum() if paused else None
                 if paused and not count:
                     continue  # every transition of this minibatch was paused: no step
-                with self._autocast(self.bf16):
-                    logits = self.actor.net(m_obs)
-                logp_all = torch.log_softmax(logits.float(), dim=-1)  # (m, A, 5)
-                new_logp = logp_all.gather(-1, m_act.unsqueeze(-1)).squeeze(-1)
-                logratio = new_logp - m_logp
-                ratio = logratio.exp()
+                loss, mb_pg, mb_v, mb_ent, ratio, logratio = self._loss_fn(
+                    m_obs, m_act, m_logp, m_adv, m_ret, m_val, m_crit, m_w, count
+                )
                 with torch.no_grad():
                     epoch_kls.append(self._approx_kl(ratio, logratio, m_w, count, cfg.kl_estimator))
                     clipped = ((ratio - 1.0).abs() > cfg.clip_eps).float()
@@ -157,28 +170,7 @@ class MAPPOLearner:
                 if per_minibatch and epoch_kls[-1] > cfg.target_kl:
                     early_stop = True  # Listing 5: this minibatch's step is not taken
                     break
-                mb_adv = m_adv
-                if cfg.norm_adv and not paused:
-                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                elif cfg.norm_adv:  # mean and unbiased std over the real transitions
-                    mu = _wmean(mb_adv, m_w, count)
-                    dev2 = (mb_adv - mu) ** 2 * m_w[:, None]
-                    std = (dev2.sum() / (count * a - 1).clamp(min=1)).sqrt()
-                    mb_adv = (mb_adv - mu) / (std + 1e-8)
-                pg_l = _wmean(torch.max(
-                    -mb_adv * ratio, -mb_adv * ratio.clamp(1 - cfg.clip_eps, 1 + cfg.clip_eps)
-                ), m_w, count)  # fmt: skip
-                ent = _wmean(-(logp_all.exp() * logp_all).sum(-1), m_w, count)
-                with self._autocast(self.bf16):
-                    v = self.critic(m_crit).float()
-                if cfg.clip_vloss:
-                    v_clip = m_val + (v - m_val).clamp(-cfg.clip_eps, cfg.clip_eps)
-                    v_l = 0.5 * _wmean(
-                        torch.max((v - m_ret) ** 2, (v_clip - m_ret) ** 2), m_w, count
-                    )
-                else:
-                    v_l = 0.5 * _wmean((v - m_ret) ** 2, m_w, count)
-                loss = pg_l - cfg.ent_coef * ent + cfg.vf_coef * v_l
+                pg_l, v_l, ent = mb_pg, mb_v, mb_ent  # the losses of the last step taken
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
@@ -217,6 +209,42 @@ class MAPPOLearner:
             "update_seconds": time.perf_counter() - start,
             "samples": int(real.sum()),
         }
+
+    def _minibatch_loss(self, m_obs, m_act, m_logp, m_adv, m_ret, m_val, m_crit, m_w, count):
+        """One minibatch's clipped surrogate + value loss - entropy bonus (eq. 29-31; CleanRL's
+        order of terms), with the policy ratio and its log for the KL guard and the clip
+        fraction. Tensors only, no host sync: ``ppo.compile`` hands the whole function,
+        forward and backward, to ``torch.compile``. ``m_w``/``count``: the real transitions'
+        weights and count, None when nothing in the rollout is paused."""
+        cfg, a = self.cfg, m_adv.shape[-1]
+        paused = m_w is not None
+        with self._autocast(self.bf16):
+            logits = self.actor.net(m_obs)
+        logp_all = torch.log_softmax(logits.float(), dim=-1)  # (m, A, 5)
+        new_logp = logp_all.gather(-1, m_act.unsqueeze(-1)).squeeze(-1)
+        logratio = new_logp - m_logp
+        ratio = logratio.exp()
+        mb_adv = m_adv
+        if cfg.norm_adv and not paused:
+            mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+        elif cfg.norm_adv:  # mean and unbiased std over the real transitions
+            mu = _wmean(mb_adv, m_w, count)
+            dev2 = (mb_adv - mu) ** 2 * m_w[:, None]
+            std = (dev2.sum() / (count * a - 1).clamp(min=1)).sqrt()
+            mb_adv = (mb_adv - mu) / (std + 1e-8)
+        pg_l = _wmean(torch.max(
+            -mb_adv * ratio, -mb_adv * ratio.clamp(1 - cfg.clip_eps, 1 + cfg.clip_eps)
+        ), m_w, count)  # fmt: skip
+        ent = _wmean(-(logp_all.exp() * logp_all).sum(-1), m_w, count)
+        with self._autocast(self.bf16):
+            v = self.critic(m_crit).float()
+        if cfg.clip_vloss:
+            v_clip = m_val + (v - m_val).clamp(-cfg.clip_eps, cfg.clip_eps)
+            v_l = 0.5 * _wmean(torch.max((v - m_ret) ** 2, (v_clip - m_ret) ** 2), m_w, count)
+        else:
+            v_l = 0.5 * _wmean((v - m_ret) ** 2, m_w, count)
+        loss = pg_l - cfg.ent_coef * ent + cfg.vf_coef * v_l
+        return loss, pg_l, v_l, ent, ratio, logratio
 
     @staticmethod
     def _approx_kl(ratio: torch.Tensor, logratio: torch.Tensor, w=None, count=None,
