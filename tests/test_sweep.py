@@ -134,3 +134,21 @@ def test_the_committed_sweeps_load_and_start_from_the_table_7_config(name, monke
     preset = load_config(ROOT / "configs" / f"{name}.yaml")
     base = load_config(ROOT / sweep["config"])
     assert preset.mode == base.mode and preset.commander.backend == base.commander.backend
+
+
+COMMITTED_CONFIGS = sorted(
+    p.relative_to(ROOT).as_posix()
+    for p in (ROOT / "configs").rglob("*.yaml")
+    if "sweeps" not in p.parts
+)
+
+
+@pytest.mark.parametrize("path", COMMITTED_CONFIGS)
+def test_every_committed_config_loads_and_names_a_world_that_loads(path) -> None:
+    """A config in configs/ (presets, soaks) that no test trains on still has to load: its
+    keys and types are checked, and its world file exists and is valid."""
+    from dagcraft.world import load_world
+
+    cfg = load_config(ROOT / path)
+    cfg.validate()
+    assert load_world(cfg.world).n_agents >= 1
