@@ -3,7 +3,8 @@
 Trains ``--warm`` updates of a config in process (so the rollouts are a real run's), keeps the
 last ``--rollouts`` of them, then times ``MAPPOLearner.update`` on copies of the same learner
 for each variant, interleaved ``--repeats`` times (ratios within one run, never across runs),
-and prints one JSON object. Variants change one thing each (see ``VARIANTS``); a variant whose
+and prints one JSON object. The target-KL guard is off, so every update runs all its epochs,
+as an update on a fresh rollout does (the guard fires ~1-2% of updates in training). Variants change one thing each (see ``VARIANTS``); a variant whose
 setting the installed torch refuses is reported as such.
 
     python scripts/bench_update.py --config configs/hrl_oracle.yaml --json
@@ -55,6 +56,9 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = load_config(args.config)
     cfg.run_dir = "runs/bench_update"
     cfg.stop_at_goal_rate = None
+    # the timed updates replay the same rollouts, which grow stale: with the guard on, they
+    # would stop at their first minibatch, not run the epochs a fresh rollout runs
+    cfg.ppo.target_kl = None
     trainer = build_trainer(cfg)
     if args.threads:
         torch.set_num_threads(args.threads)
