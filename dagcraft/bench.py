@@ -145,22 +145,34 @@ def gemm_peak(learner, rows_actor: int, rows_critic: int, seconds: float = 2.0) 
 
 def update_profile(trainer, rollouts: list, gemm_seconds: float = 2.0) -> dict[str, Any]:
     """From the same run: the learner alone on the run's own last rollouts (a copy of it, so
-    the run is untouched), the FLOPs those updates do (counted by torch's FlopCounterMode:
-    forward and backward matmuls of the epochs actually run), the sim alone collecting, and
-    the matmul peak of the update's shapes."""
+    the run is untouched), the FLOPs those updates do (counted by torch's FlopCounterMode on
+    an eager copy: forward and backward matmuls of every epoch), the sim alone collecting,
+    and the matmul peak of the update's shapes. The copies run without the target-KL guard
+    (see ``twin``), so every replayed update runs all its epochs."""
     import copy
 
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
     steps = sum(int(ro.real_steps()) for ro in rollouts)
-    counted = copy.deepcopy(trainer.learner)
+
+    def twin(compile_: bool):
+        # the run's last rollouts are 1-4 policy versions old by now: with the target-KL guard
+        # on, the replayed updates would stop early, which a fresh rollout's update rarely does
+        # (~1% of updates); so every replayed update runs all its epochs
+        t = copy.deepcopy(trainer.learner)
+        t.cfg = dataclasses.replace(t.cfg, target_kl=None)
+        if not compile_:
+            t._compiled_loss = None  # FLOPs are counted on eager ops (compiled kernels hide them)
+        return t
+
+    counted = twin(compile_=False)
     with FlopCounterMode(display=False) as fc:
         for ro in rollouts:
             counted.update(ro)
     flops = fc.get_total_flops()
-    timed = copy.deepcopy(trainer.learner)
-    timed.update(rollouts[0])  # warm-up (kernel caches of these shapes)
+    timed = twin(compile_=True)
+    timed.update(rollouts[0])  # warm-up (kernel caches of these shapes; a compile)
     t0 = time.perf_counter()
     for ro in rollouts:
         timed.update(ro)

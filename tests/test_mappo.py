@@ -3,6 +3,7 @@ transitions, and the observations the learner rebuilds from the global state."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 
@@ -392,6 +393,31 @@ def test_compile_without_a_cxx_compiler_is_an_error_naming_the_setting(monkeypat
     monkeypatch.setenv("CXX", "no-such-cxx-compiler")
     with pytest.raises(ValueError, match=r"ppo\.compile.*no-such-cxx-compiler"):
         MAPPOLearner(SPEC, PPOConfig(compile=True))
+
+
+def test_a_copy_of_a_compiled_learner_computes_with_its_own_networks(monkeypatch):
+    """A compiled function closes over the learner it was made for: a deepcopy (the benchmark
+    profiles a copy of the run's learner) must compile its own, not train the original's."""
+    from dagcraft.services.learner import mappo
+
+    made = []
+
+    def fake_compile(fn):  # like torch.compile: a new function closing over the bound method
+        made.append(fn.__self__)
+        return lambda *args: fn(*args)
+
+    monkeypatch.setattr(mappo, "compiled", fake_compile)
+    cfg = small_cfg(bf16="off", compile=True)
+    learner = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    ro = collect(learner, cfg)
+    twin = copy.deepcopy(learner)
+    assert made == [learner, twin]
+    before = {k: v.clone() for k, v in learner.actor.state_dict().items()}
+    twin.update(ro)
+    for k, v in learner.actor.state_dict().items():
+        assert torch.equal(v, before[k])  # the original is untouched
+    assert all(p.grad is None for p in learner.params)
+    assert any(not torch.equal(v, before[k]) for k, v in twin.actor.state_dict().items())
 
 
 @pytest.mark.slow

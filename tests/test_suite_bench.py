@@ -113,3 +113,25 @@ def test_a_recorded_bench_run_shows_its_interventions_on_the_dashboard(tmp_path)
     assert snap["decisions"]["total"] == len(weights_kind) == len(asked) == out["board"]["queries"]
     assert len(snap["weights"]["update"]) >= out["updates"] - 1
     assert snap["errors"] == 0
+
+
+def test_the_update_profile_runs_every_epoch_of_the_replayed_updates(tmp_path):
+    """`bench train`'s profile replays the run's last rollouts on a copy of its learner. They
+    are stale by then, so with the run's target-KL guard (here one that fires on every update)
+    the copies would stop after an epoch; the profile runs them without it, so the FLOPs
+    follow the epochs: ~2x for 4 epochs against 2."""
+    from dagcraft.bench import bench_train
+
+    flops = {}
+    for epochs in (2, 4):
+        cfg = load_config(suite_path().parents[1] / "configs" / "hrl_oracle.yaml")
+        cfg.num_envs, cfg.num_steps, cfg.log_every = 8, 16, 1000
+        cfg.ppo.num_epochs, cfg.ppo.target_kl, cfg.ppo.torch_threads = epochs, 1e-12, 1
+        cfg.run_dir = str(tmp_path / f"e{epochs}")
+        out = bench_train(cfg, max_steps=8 * 16 * 6, eval_episodes=0, profile=True)
+        assert out["kl_early_stops"] >= 1  # the run's own guard did fire
+        assert out["update_flops_per_step"] > 0 and out["gemm_peak_flops_per_s"] > 0
+        assert 0 < out["update_flops_fraction_of_peak"] < 1.5
+        flops[epochs] = out["update_flops_per_step"]
+    # all epochs, plus one forward critic pass per update (the values for GAE)
+    assert 1.7 < flops[4] / flops[2] < 2.0, flops

@@ -101,9 +101,22 @@ class MAPPOLearner:
         self.kl_early_stops = 0
         self._eye = np.eye(self.n_opt, dtype=np.float32)
         self.bf16 = ppo.bf16 == "on" or (ppo.bf16 == "auto" and native_bf16())
-        self._loss_fn = self._minibatch_loss
-        if ppo.compile:
-            self._loss_fn = compiled(self._minibatch_loss)
+        self._compiled_loss = compiled(self._minibatch_loss) if ppo.compile else None
+
+    def __getstate__(self) -> dict:
+        # a compiled function is bound to this learner's modules: a copy (deepcopy, pickle)
+        # compiles its own (TorchInductor's cache makes that seconds, not a minute)
+        state = self.__dict__.copy()
+        state["_compiled_loss"] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if self.cfg.compile:
+            self._compiled_loss = compiled(self._minibatch_loss)
+
+    def _loss_fn(self, *args):
+        return (self._compiled_loss or self._minibatch_loss)(*args)
 
     @staticmethod
     def _autocast(enabled: bool):
