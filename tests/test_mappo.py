@@ -6,6 +6,8 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import os
+import shutil
 
 import numpy as np
 import pytest
@@ -421,6 +423,9 @@ def test_a_copy_of_a_compiled_learner_computes_with_its_own_networks(monkeypatch
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(
+    shutil.which(os.environ.get("CXX", "g++")) is None, reason="TorchInductor needs a C++ compiler"
+)
 def test_the_compiled_loss_is_the_eager_loss():
     """ppo.compile hands _minibatch_loss to torch.compile (TorchInductor, ~1 min to build
     here): the same losses, ratio and gradients as eager on the same minibatch, fp32."""
