@@ -4,8 +4,9 @@ Trains ``--warm`` updates of a config in process (so the rollouts are a real run
 last ``--rollouts`` of them, then times ``MAPPOLearner.update`` on copies of the same learner
 for each variant, interleaved ``--repeats`` times (ratios within one run, never across runs),
 and prints one JSON object. The target-KL guard is off, so every update runs all its epochs,
-as an update on a fresh rollout does (the guard fires ~1-2% of updates in training). Variants change one thing each (see ``VARIANTS``); a variant whose
-setting the installed torch refuses is reported as such.
+as an update on a fresh rollout does (the guard fires on ~1-2% of updates in training).
+Variants change one thing each (see ``VARIANTS``); a variant whose setting the installed torch
+refuses is reported as such.
 
     python scripts/bench_update.py --config configs/hrl_oracle.yaml --json
 """

@@ -38,7 +38,7 @@ def test_a_bounded_history_keeps_the_last_updates_and_the_file_keeps_all(tmp_pat
     assert [json.loads(line)["update"] for line in lines] == [1, 2, 3, 4, 5]
 
 
-def test_in_process_the_history_is_whole_and_the_service_bounds_it(tmp_path) -> None:
+def test_in_process_the_history_is_whole(tmp_path) -> None:
     torch.set_num_threads(1)
     cfg, spec, rollouts = _rollouts(tmp_path, 3)
     driver = LearnerDriver(spec, cfg, LocalTransport(spec), run_dir=tmp_path / "run")
@@ -47,4 +47,19 @@ def test_in_process_the_history_is_whole_and_the_service_bounds_it(tmp_path) -> 
         driver.on_rollout(ro)
         driver.step(block=False)
     assert [h["update"] for h in driver.history] == [1, 2, 3]
+    assert driver.history.maxlen is None
+
+
+def test_the_learner_service_bounds_its_history(tmp_path) -> None:
+    """The real service shell on a loopback router: its driver keeps HISTORY_LIMIT updates."""
+    from dagcraft.bus import Router
+    from dagcraft.service import ServiceConfig, ServiceContext
+
+    with Router() as router:
+        cfg = ServiceConfig(config="configs/hrl_oracle.yaml", run_id="history",
+                            run_dir=str(tmp_path), connect=router.endpoint,
+                            metrics_port=-1)  # fmt: skip
+        with ServiceContext("learner", cfg) as ctx:
+            svc = service.LearnerService(cfg, ctx)
+            assert svc.driver.history.maxlen == service.HISTORY_LIMIT
     assert 1 <= service.HISTORY_LIMIT <= 1000
