@@ -16,6 +16,7 @@ commander:
   backend: hf
   model: smollm2
   adapter: finetune/adapters/smollm2-general
+  weights_dag: false  # the kept adapter was trained on the report alone (its README)
   reasoning_tokens: 128
   timeout_s: 120
 mixing:

@@ -277,6 +277,18 @@ class CommanderConfig:
     constrain: str = "names"
     """What the reply format allows per agent: 'names' (any option; the DAG is checked after, as
     the thesis's LLM was free to hallucinate) or 'feasible' (only DAG-feasible options)."""
+    scaffold: bool = False
+    """hf: write the reasoning fields as the fine-tuning data's checklists (docs/finetune.md,
+    "Scaffolded decoding"): the names (items, needs, options, weight keys) come from the world
+    and the report, in order; every count, status and logit is the model's choice, and each
+    weights number is the logit its own line chose. For an adapter trained on those replies
+    (smollm2-general); a model that never saw the form gains nothing from it."""
+    weights_dag: bool = True
+    """A Mixing Board weight query's chat starts with a system turn that shows the world's DAG
+    (``prompts.weights_system_prompt``), before the situation report. The thesis's report
+    (5.4) lists no DAG: false reproduces that prompt (and is what adapters trained before
+    2026-12-22 saw). On a world the model never saw, the report alone does not say which
+    targets are traps or which come next (docs/decisions.md)."""
     cache_size: int = 4096
     """LRU cache entries (canonical prompt -> validated reply); 0 disables the cache."""
     cache_path: str | None = None

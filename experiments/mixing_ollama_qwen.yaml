@@ -7,6 +7,7 @@ base: configs/mixing_scripted.yaml
 overrides:
   commander:
     backend: ollama
+    weights_dag: false  # the thesis's prompt: the situation report alone (5.4)
     model: qwen2.5:7b
     host: http://127.0.0.1:11434
 seeds: [0]

@@ -7,6 +7,7 @@ base: configs/mixing_scripted.yaml
 overrides:
   commander:
     backend: openai
+    weights_dag: false  # the thesis's prompt: the situation report alone (5.4)
     model: gemini-2.5-flash-lite
     base_url: http://127.0.0.1:8000/v1
     api_key_env: OPENAI_API_KEY

@@ -10,6 +10,7 @@ overrides:
     query: true  # ask the LLM once at the rename (a converged run keeps the trigger shut)
   commander:
     backend: ollama
+    weights_dag: false  # the thesis's prompt: the situation report alone (5.4)
     model: qwen2.5:7b
     host: http://127.0.0.1:11434
 seeds: [0]

@@ -12,6 +12,9 @@ from pathlib import Path
 
 log = logging.getLogger("dagcraft.finetune")
 
+WEIGHTS_PROMPTS = ("dag", "report")
+"""A weights example's prompt: the DAG's system turn then the report, or the report alone."""
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``finetune`` command (and its subcommands) to a ``dagcraft`` subparsers object."""
@@ -44,6 +47,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="states per world and query kind (a phase-stratified sample above it)")  # fmt: skip
     w.add_argument("--kinds", default=",".join(KINDS),
                    help="query kinds: options (HRL), weights (the Mixing Board)")  # fmt: skip
+    w.add_argument("--weights-prompt", choices=WEIGHTS_PROMPTS, default="dag",
+                   help="weights examples: dag (the DAG's system turn, then the report: the "
+                        "commander's weights_dag: true) or report (the report alone)")  # fmt: skip
 
     q = fsub.add_parser("train", help="LoRA/QLoRA SFT with TRL from a preset YAML")
     q.add_argument("--config", required=True,
@@ -63,6 +69,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--per-world", type=int, default=None, metavar="N",
                    help="N examples per world, seeded and stratified by kind and phase")  # fmt: skip
     q.add_argument("--seed", type=int, default=0, help="seed of the worlds' examples and samples")
+    q.add_argument("--weights-prompt", choices=WEIGHTS_PROMPTS, default="dag",
+                   help="with --worlds: the weights examples' prompt (as finetune dataset)")  # fmt: skip
     q.add_argument("--json", action="store_true",
                    help="print one JSON object last: exact match overall and per world")  # fmt: skip
     q.add_argument("--text-tokens", type=int, default=None,
@@ -78,7 +86,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--modes", default="constrained,greedy",
                    help="comma list of decoding modes: constrained, greedy, feasible "
                         "(constrained to the DAG's options, the commander's constrain: feasible), "
-                        "scripted (the labellers' own replies: no model)")  # fmt: skip
+                        "scaffold (constrained, the reasoning written as the data's checklists: "
+                        "the commander's scaffold: true), scripted (the labellers' own replies: no model)")  # fmt: skip
     q.add_argument("--no-base", action="store_true", help="skip the base model")
     q.add_argument("--out", type=Path, default=None, help="JSON report (default: beside adapter)")
     q.add_argument("--threads", type=int, default=None, help="torch threads")
@@ -132,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
             modes=modes, include_base=not args.no_base, out=args.out, threads=args.threads,
             per_phase=args.per_phase, base_report=args.base_report, worlds=args.worlds,
             per_world=args.per_world, seed=args.seed, text_tokens=args.text_tokens,
-            max_new_tokens=args.max_new_tokens,
+            max_new_tokens=args.max_new_tokens, weights_dag=args.weights_prompt == "dag",
         )  # fmt: skip
         print_table(report)
         if args.json:
@@ -160,7 +169,7 @@ def _world_dataset(args: argparse.Namespace) -> int:
         heldout_worlds=str(args.heldout_worlds) if args.heldout_worlds else None,
         thesis=args.thesis, states_per_world=args.states_per_world,
         kinds=[k.strip() for k in args.kinds.split(",") if k.strip()], seed=args.seed,
-        dag_check=args.dag_check,
+        dag_check=args.dag_check, weights_dag=args.weights_prompt == "dag",
     )  # fmt: skip
     try:
         report = make_world_dataset(args.out, cfg)

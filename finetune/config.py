@@ -57,6 +57,9 @@ class FinetuneConfig:
     """Across worlds: states per world and query kind (a phase-stratified sample above it)."""
     dataset_kinds: list[str] = field(default_factory=lambda: ["options", "weights"])
     """Across worlds: the query kinds (``options`` for HRL, ``weights`` for the Mixing Board)."""
+    dataset_weights_dag: bool = True
+    """Across worlds: weights examples start with the DAG's system turn (the commander's
+    ``weights_dag``, which must match at run time); false: the report alone."""
     output_dir: str | None = None
     """Where the adapter, logs and TensorBoard events go; null: runs/finetune/<name>."""
 
@@ -158,7 +161,7 @@ class FinetuneConfig:
             worlds=self.dataset_worlds, heldout_worlds=self.dataset_heldout_worlds,
             thesis=self.dataset_thesis, states_per_world=self.dataset_states_per_world,
             kinds=list(self.dataset_kinds), seed=self.dataset_seed,
-            dag_check=self.dataset_dag_check,
+            dag_check=self.dataset_dag_check, weights_dag=self.dataset_weights_dag,
         )  # fmt: skip
 
     @property

@@ -13,7 +13,9 @@ Per model and held-out example:
   miss), ``constrained`` = the commander's ``ConstrainedDecoder`` (always valid JSON naming
   real options: what the hf backend does at run time) and ``feasible`` = the same decoder with
   the option choices limited to what the DAG allows for the inventory (the backend's
-  ``constrain: feasible``; a reply that ``constrained`` gets right is right here too).
+  ``constrain: feasible``; a reply that ``constrained`` gets right is right here too), and
+  ``scaffold`` = ``constrained`` with the reasoning fields written as the data's checklists
+  (the names from the world, every count, status and logit the model's: ``commander.scaffold``).
 
 Results are split by phase, by whether the prompt had the synthetic failure prior (the
 "reflection prefix"), by SOA, and by whether the inventory appears in the training set at all.
@@ -53,9 +55,10 @@ from dagcraft.world import WorldSpec, load_world
 
 log = logging.getLogger("dagcraft.finetune")
 
-MODES = ("constrained", "greedy", "feasible", "scripted")
+MODES = ("constrained", "greedy", "feasible", "scaffold", "scripted")
 MODEL_MODES = MODES[:3]
-"""The modes a model decodes in; ``scripted`` is the labellers' own reply (no model)."""
+"""The modes a model decodes in by default; ``scaffold`` (the commander's ``scaffold: true``)
+is asked for by name, ``scripted`` is the labellers' own reply (no model)."""
 
 
 def adapter_meta(adapter: str | Path | None) -> dict:
@@ -81,14 +84,14 @@ longest checklist (the ``named`` style, an SOA-corrupted inventory) is ~140 Smol
 
 
 def reply_segments(spec: WorldSpec, *, reflection: bool, text_tokens: int = TEXT_TOKENS,
-                   bits: int | None = None):  # fmt: skip
+                   bits: int | None = None, scaffold: bool = False):  # fmt: skip
     """The constrained template of a reply, exactly the hf backend's
     (``llm.assignment_format`` + ``llm.constrained_segments``): the dataset's keys in its order,
     free text for reasoning keys, a choice of option names (with ``bits``: only the options the
     DAG allows for that inventory, the commander's ``constrain: feasible``)."""
     from dagcraft.services.commander.llm import assignment_format, constrained_segments
 
-    fmt = assignment_format(spec, reflection=reflection, bits=bits)
+    fmt = assignment_format(spec, reflection=reflection, bits=bits, scaffold=scaffold)
     return constrained_segments(fmt, text_tokens)
 
 
@@ -164,16 +167,17 @@ class _Scorer:
             self._decoder = ConstrainedDecoder(self.model, self.tok)
         return self._decoder
 
-    def constrained(self, messages: list[dict], reflection: bool, bits: int | None = None) -> str:
+    def constrained(self, messages: list[dict], reflection: bool, bits: int | None = None,
+                    scaffold: bool = False) -> str:  # fmt: skip
         segs = reply_segments(self.spec, reflection=reflection, bits=bits,
-                              text_tokens=self.text_tokens)  # fmt: skip
+                              text_tokens=self.text_tokens, scaffold=scaffold)  # fmt: skip
         return self.decoder.render(messages[:-1], segs)
 
-    def constrained_weights(self, messages: list[dict]) -> str:
+    def constrained_weights(self, messages: list[dict], scaffold: bool = False) -> str:
         """A weights reply as the hf backend decodes it (``llm.weights_format``)."""
         from dagcraft.services.commander.llm import constrained_segments, weights_format
 
-        fmt = weights_format(messages[-2]["content"])
+        fmt = weights_format(messages[-2]["content"], scaffold=scaffold)
         return self.decoder.render(messages[:-1], constrained_segments(fmt, self.text_tokens))
 
 
@@ -375,10 +379,11 @@ def score_model(model, tok, spec: WorldSpec | None, records: Sequence[dict], tra
                                            if "world" in meta else GREEDY_TOKENS_ONE_WORLD)  # fmt: skip
                 text = scorer.greedy(msgs, limit)
             elif weights:  # constrained and feasible alike: numbers have no DAG choice
-                text = scorer.constrained_weights(msgs)
-            else:  # constrained (any option name) or feasible (only the DAG's options)
+                text = scorer.constrained_weights(msgs, scaffold=mode == "scaffold")
+            else:  # constrained/scaffold (any option name) or feasible (the DAG's options)
                 bits = meta["bits"] if mode == "feasible" else None
-                text = scorer.constrained(msgs, bool(meta["reflection_prompt"]), bits)
+                text = scorer.constrained(msgs, bool(meta["reflection_prompt"]), bits,
+                                          scaffold=mode == "scaffold")  # fmt: skip
             row[mode] = {"reply": text, "outcome": outcome(w, text, meta),
                          "reasoning": reasoning_match(text, msgs[-1]["content"])}  # fmt: skip
         decoder = scorer._decoder
@@ -496,14 +501,15 @@ def sample_per_world(records: Sequence[dict], n: int, seed: int = 0) -> list[dic
     return [records[i] for i in sorted(keep)]
 
 
-def world_records(directory: str | Path, *, seed: int = 0,
-                  states_per_world: int = 32) -> tuple[list[dict], dict[str, WorldSpec]]:  # fmt: skip
+def world_records(directory: str | Path, *, seed: int = 0, states_per_world: int = 32,
+                  weights_dag: bool = True) -> tuple[list[dict], dict[str, WorldSpec]]:  # fmt: skip
     """The examples of every world file in ``directory`` (both kinds, drawn as the dataset
-    draws a world's), and the specs by name. Any valid world file works."""
+    draws a world's; ``weights_dag``: as ``WorldsConfig.weights_dag``), and the specs by
+    name. Any valid world file works."""
     from dagcraft.finetune.multiworld import World, WorldsConfig, generator_origin, is_thesis
     from dagcraft.finetune.multiworld import world_examples as examples_of
 
-    cfg = WorldsConfig(seed=seed, states_per_world=states_per_world)
+    cfg = WorldsConfig(seed=seed, states_per_world=states_per_world, weights_dag=weights_dag)
     records: list[dict] = []
     specs: dict[str, WorldSpec] = {}
     files = sorted(Path(directory).glob("*.yaml"))
@@ -531,7 +537,7 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
              base_report: str | Path | None = None,
              worlds: str | Path | None = None, per_world: int | None = None,
              seed: int = 0, text_tokens: int | None = None,
-             max_new_tokens: int | None = None) -> dict:  # fmt: skip
+             max_new_tokens: int | None = None, weights_dag: bool = True) -> dict:  # fmt: skip
     """Score the base model and/or the adapter on ``val.jsonl`` (or a per-phase subset), or on
     the worlds of the folder ``worlds`` (``per_world`` examples of each); write and return the
     report. ``base_report`` reuses the base model's scores from an earlier run. The
@@ -548,7 +554,7 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
     train_data = default_data_dir(meta)
     spec: WorldSpec | None = None
     if worlds is not None:
-        records, specs = world_records(worlds, seed=seed)
+        records, specs = world_records(worlds, seed=seed, weights_dag=weights_dag)
         data_dir = None
     else:
         data_dir = Path(data) if data else train_data

@@ -58,6 +58,7 @@ from dagcraft.services.commander.mixing.policy import (
 )
 from dagcraft.services.commander.mixing.report import Intervention, situation_report
 from dagcraft.services.commander.mixing.trigger import CriticTrigger
+from dagcraft.services.commander.prompts import weights_messages
 from dagcraft.world import WorldSpec, load_world, parse_world_text, suite_path
 
 log = logging.getLogger("dagcraft.finetune")
@@ -109,6 +110,9 @@ class WorldsConfig:
     """As in ``DatasetConfig``: the options examples are drawn exactly as there."""
     train_copies: int = 1
     """How many times the training part is repeated (each copy shuffled)."""
+    weights_dag: bool = True
+    """A weights example's chat starts with the DAG's system turn (``commander.weights_dag``:
+    the prompt the commander sends with that setting); false: the report alone."""
 
     def validate(self) -> None:
         checks = [
@@ -465,8 +469,9 @@ def applied_weights(spec: WorldSpec, logits: Sequence[float], allowed: Sequence[
 
 
 def draw_weights(spec: WorldSpec, bits: int, phase: int, rng: random.Random,
-                 mix: MixingConfig | None = None) -> dict:  # fmt: skip
-    """One weights conversation (the situation report and the policy's reply) with its meta."""
+                 mix: MixingConfig | None = None, *, dag: bool = True) -> dict:  # fmt: skip
+    """One weights conversation (the situation report, after the DAG's system turn when
+    ``dag``, and the policy's reply) with its meta."""
     mix = mix or MixingConfig()
     k = mix.budget_for(spec)
     completion = completion_profile(spec, bits, rng)
@@ -488,7 +493,7 @@ def draw_weights(spec: WorldSpec, bits: int, phase: int, rng: random.Random,
         spec.subtask_by_name[s].produces for s in mastered_subtasks(spec, bits)
     )
     return {
-        "messages": [{"role": "user", "content": report},
+        "messages": [*weights_messages(spec, report, dag=dag),
                      {"role": "assistant", "content": reply}],
         "meta": {
             "kind": "weights", "phase": phase_of(spec, mastered_bits), "bits": bits,
@@ -522,7 +527,7 @@ def world_examples(world: World, cfg: WorldsConfig) -> list[dict]:
             out.append(rec)
     if "weights" in cfg.kinds:
         for bits, phase in states:
-            rec = draw_weights(spec, bits, phase, rng)
+            rec = draw_weights(spec, bits, phase, rng, dag=cfg.weights_dag)
             rec["meta"] = {**common, **rec["meta"]}
             out.append(rec)
     return out

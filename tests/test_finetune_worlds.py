@@ -166,9 +166,11 @@ def test_both_query_kinds_with_labels_the_commander_reads(small):
         else:
             # the board's parser reads the frontier policy's logits; the policy answering the
             # prompt itself gives the same reply
-            assert [x["role"] for x in msgs] == ["user", "assistant"]
+            # (the DAG's system turn first: weights_dag is on by default)
+            assert [x["role"] for x in msgs] == ["system", "user", "assistant"]
+            assert msgs[0]["content"] == prompts.weights_system_prompt(spec)
             assert parse_weights_reply(msgs[-1]["content"], spec).logits.tolist() == m["label"]
-            assert FrontierWeights(spec).ask_weights(msgs[0]["content"])[0] == msgs[-1]["content"]
+            assert FrontierWeights(spec).ask_weights(msgs[1]["content"])[0] == msgs[-1]["content"]
             assert m["weights"] == pytest.approx(
                 mw.applied_weights(spec, m["label"], m["allowed"]).tolist(), abs=1e-6
             )

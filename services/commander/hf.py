@@ -177,12 +177,64 @@ class TokenTrie:
 
 @dataclass
 class Segment:
-    """One piece of a constrained reply: a literal, free text, or a choice among strings."""
+    """One piece of a constrained reply: a literal, free text, a choice among strings, a
+    number, or a scaffold (``checklist`` / ``statuses``: a reasoning field written as the
+    fine-tuning data's checklist, see :func:`checklist_steps`), or ``copy`` (the number a
+    ``statuses`` scaffold wrote for the key ``value``)."""
 
-    kind: str  # "literal" | "text" | "choice" | "number"
+    kind: str  # "literal" | "text" | "choice" | "number" | "checklist" | "statuses" | "copy"
     value: str = ""
     choices: tuple[str, ...] = ()
     max_tokens: int = 24
+    items: tuple = ()
+
+
+# ---- scaffolds: the reasoning's structure from the world, its content from the model ------------
+#
+# A scaffold writes a reasoning field in the exact form of the fine-tuning data's replies
+# (``finetune.dataset.dag_check_text``, ``mixing.policy.frontier_logits``), one step at a time:
+# the names (items, needs, options, weight keys) are literals taken from the world / the report,
+# in their order; every count, status and logit is the model's choice among the values that
+# form allows. A step is ("lit", text) or ("choice", strings); the driver sends the chosen
+# string back. The decisions that follow (the options, the logits) are then the model's own,
+# read off its own checklist: see docs/finetune.md, "Scaffolded decoding".
+
+CHECK_COUNTS = (" 0", " 1")
+CHECK_VERDICTS = (" blocked", " ready")
+WEIGHT_STATUSES = (" trap", " locked", " mastered", " ready", " opening")
+WEIGHT_LOGITS = (" -3", " 0", " 1", " 3")
+
+
+def checklist_steps(items: Sequence[tuple[str, tuple[str, ...], str]]):
+    """The HRL checklist (``dag_check``, style ``named``) as scaffold steps. ``items``: (item,
+    needs, option) per subtask in topological order. Returns the options the model marked
+    ready, in order (the reply's "Feasible" list is theirs)."""
+    ready: list[str] = []
+    for i, (item, needs, option) in enumerate(items):
+        yield ("lit", ("; " if i else "") + item)
+        if (yield ("choice", CHECK_COUNTS)) == " 1":
+            yield ("lit", " done")
+            continue
+        if needs:
+            yield ("lit", " needs")
+            for n in needs:
+                yield ("lit", f" {n}")
+                yield ("choice", CHECK_COUNTS)
+        if (yield ("choice", CHECK_VERDICTS)) == " ready":
+            ready.append(option)
+            yield ("lit", f" {option}")
+    yield ("lit", f". Feasible: {', '.join(ready) or 'none (all done)'}.")
+    return ready
+
+
+def statuses_steps(keys: Sequence[str], numbers: dict[str, str]):
+    """The Mixing Board's weights reasoning (``key status logit; ...``) as scaffold steps;
+    each key's chosen logit is put in ``numbers`` for the ``copy`` segment of its field."""
+    for i, key in enumerate(keys):
+        yield ("lit", ("; " if i else "") + key)
+        yield ("choice", WEIGHT_STATUSES)
+        numbers[key] = (yield ("choice", WEIGHT_LOGITS)).strip()
+    yield ("lit", ".")
 
 
 class ConstrainedDecoder:
@@ -205,6 +257,8 @@ class ConstrainedDecoder:
         self._tries: dict[tuple[str, ...], TokenTrie] = {}
         self._closers: dict[str, dict[int, int]] = {}
         self._carry = ""  # characters of the coming literals already fed (by a closing token)
+        self._tail = ""  # literal text held back to be tokenized with the next literal
+        self._numbers: dict[str, str] = {}  # the logits a statuses scaffold wrote, by key
         self._past = None  # the KV cache of the tokens in self._fed
         self._fed: list[int] = []
         self._pending: list[int] = []
@@ -238,7 +292,7 @@ class ConstrainedDecoder:
         self.prefix_reused += keep
         self._pending = ids[keep:]
         text = ""
-        self._carry = ""
+        self._carry, self._tail, self._numbers = "", "", {}
         for i, seg in enumerate(segments):
             if seg.kind == "literal":
                 piece = seg.value
@@ -248,9 +302,19 @@ class ConstrainedDecoder:
                 else:
                     rest = piece[len(carry) :] if piece.startswith(carry) else piece
                     self._carry = ""
-                if rest:
-                    self._pending += self.tok.encode(rest, add_special_tokens=False)
+                self._tail += rest  # literals run together, encoded before the next choice
+            elif seg.kind == "copy":  # a scaffold's number: literal text joined to the next
+                piece = self._numbers.get(seg.value, "0")
+                self._tail += piece
+            elif seg.kind in ("checklist", "statuses"):
+                self._flush()
+                if seg.kind == "checklist":
+                    steps = checklist_steps(seg.items)
+                else:
+                    steps = statuses_steps(seg.items, self._numbers)
+                piece = self._scaffold(steps)
             elif seg.kind == "text":
+                self._flush()
                 follow = ""
                 for nxt in segments[i + 1 :]:
                     if nxt.kind != "literal":
@@ -259,14 +323,53 @@ class ConstrainedDecoder:
                 piece = self._free(self.text_ok, self._quote, seg.max_tokens,
                                    closers=self._closing_tokens(follow))  # fmt: skip
             elif seg.kind == "number":
+                self._flush()
                 piece = self._free(self.number_ok, self._number_end, seg.max_tokens).strip()
                 if not _is_number(piece):
                     piece = "0"
                     self._pending += self.tok.encode(piece, add_special_tokens=False)
             else:
+                self._flush()
                 piece = self._choose(seg.choices)
+                if self._pending and self._texts[self._pending[-1]] == '"':
+                    # the closing quote joins the literal after it (``",`` is one token)
+                    self._pending.pop()
+                    self._tail = '"'
             text += piece
+        self._flush()
         return text
+
+    def _flush(self) -> None:
+        """Encode the literal text held back (literal segments, a scaffold's last words, a
+        copied number) as the pending input. Consecutive literals are tokenized together, as
+        in the training text (a scaffold's ``B.`` then ``"`` then ``, "agent_0_option"`` is
+        one ``.",`` token there, not three)."""
+        if self._tail:
+            self._pending += self.tok.encode(self._tail, add_special_tokens=False)
+            self._tail = ""
+
+    def _scaffold(self, steps) -> str:
+        """Drive scaffold ``steps``: literals run together until the next choice; the last
+        literal is held back for what follows the field (see :meth:`_flush`)."""
+        text, lit = "", ""
+        try:
+            step = next(steps)
+            while True:
+                kind, value = step
+                if kind == "lit":
+                    lit += value
+                    step = next(steps)
+                    continue
+                if lit:
+                    self._pending += self.tok.encode(lit, add_special_tokens=False)
+                    text, lit = text + lit, ""
+                chosen = self._choose(tuple(value))
+                text += chosen
+                step = steps.send(chosen)
+        except StopIteration:
+            pass
+        self._tail = lit
+        return text + lit
 
     @property
     def _quote(self) -> list[int]:

@@ -48,6 +48,9 @@ from dagcraft.world import WorldSpec
 log = logging.getLogger("dagcraft.commander.llm")
 
 TEXT, CHOICE, NUMBER = "text", "choice", "number"
+CHECKLIST, STATUSES = "checklist", "statuses"
+"""Reasoning fields the hf decoder writes as a scaffold (``commander.scaffold``; ``hf.py``);
+to a schema-driven server they are plain strings."""
 
 
 class BackendError(RuntimeError):
@@ -78,9 +81,17 @@ def constrained_segments(fmt: ReplyFormat, text_tokens: int) -> list:
     from dagcraft.services.commander.hf import Segment
 
     segs: list = []
+    scaffolded: set[str] = set()  # keys whose numbers a statuses scaffold writes
     for i, (key, kind, choices) in enumerate(fmt.fields):
         sep = "{" if i == 0 else ", "
-        if kind == TEXT:
+        if kind in (CHECKLIST, STATUSES):
+            segs += [Segment("literal", f'{sep}"{key}": "'), Segment(kind, items=choices),
+                     Segment("literal", '"')]  # fmt: skip
+            if kind == STATUSES:
+                scaffolded.update(choices)
+        elif kind == NUMBER and key in scaffolded:
+            segs += [Segment("literal", f'{sep}"{key}": '), Segment("copy", value=key)]
+        elif kind == TEXT:
             segs += [Segment("literal", f'{sep}"{key}": "'),
                      Segment("text", max_tokens=text_tokens), Segment("literal", '"')]  # fmt: skip
         elif kind == CHOICE:
@@ -92,8 +103,17 @@ def constrained_segments(fmt: ReplyFormat, text_tokens: int) -> list:
     return segs
 
 
-def assignment_format(spec: WorldSpec, *, reflection: bool, bits: int | None = None) -> ReplyFormat:
-    """The assignment reply; with ``bits`` the choices are only the DAG-feasible options."""
+def checklist_items(spec: WorldSpec) -> tuple[tuple[str, tuple[str, ...], str], ...]:
+    """(item, needs, option) per subtask in topological order: the names of the dag_check
+    checklist (``finetune.dataset.dag_check_text``) that a scaffold writes."""
+    order = [spec.subtask_by_name[n] for n in spec.topo_order]
+    return tuple((s.produces, tuple(s.requires), s.option) for s in order)
+
+
+def assignment_format(spec: WorldSpec, *, reflection: bool, bits: int | None = None,
+                      scaffold: bool = False) -> ReplyFormat:  # fmt: skip
+    """The assignment reply; with ``bits`` the choices are only the DAG-feasible options; with
+    ``scaffold`` the dag_check is the world's checklist (hf: names fixed, counts chosen)."""
     fields = []
     for key in prompts.reply_keys(spec, reflection=reflection):
         if key.startswith("agent_"):
@@ -101,6 +121,8 @@ def assignment_format(spec: WorldSpec, *, reflection: bool, bits: int | None = N
                 o.name for o in spec.options if bits is None or spec.option_feasible(o.index, bits)
             )
             fields.append((key, CHOICE, names))
+        elif scaffold and key == prompts.DAG_CHECK:
+            fields.append((key, CHECKLIST, checklist_items(spec)))
         else:
             fields.append((key, TEXT, ()))
     return ReplyFormat(tuple(fields))
@@ -133,6 +155,8 @@ class LLMSettings:
     fallback: str = "previous"  # "previous" | "oracle"
     repair: bool = True
     constrain: str = "names"  # "names" | "feasible" (hf/ollama/openai schema choices)
+    scaffold: bool = False  # hf: the reasoning fields as the fine-tuning data's checklists
+    weights_dag: bool = True  # a weight query's chat starts with the DAG's system turn
     timeout_s: float = 30.0
     cache_size: int = 4096
     cache_path: str | None = None
@@ -372,7 +396,10 @@ class LLMBackend(Backend):
 
     def _ask(self, msgs: list[dict], ps: prompts.PromptState, reflect: bool) -> _Outcome:
         fmt = assignment_format(
-            self.spec, reflection=reflect, bits=ps.bits if self.s.constrain == "feasible" else None
+            self.spec,
+            reflection=reflect,
+            bits=ps.bits if self.s.constrain == "feasible" else None,
+            scaffold=self.s.scaffold,
         )
         out = _Outcome(None)
         convo = list(msgs)
@@ -448,12 +475,13 @@ class LLMBackend(Backend):
 
     # ---- the Mixing Board's weight queries ----------------------------------------------------
     def ask_weights(self, prompt: str) -> tuple[str, bool]:
-        """The reply to a situation report (5.4): the report as the user turn; the reply format
+        """The reply to a situation report (5.4): the report as the user turn (after the DAG's
+        system turn, ``weights_dag``: ``prompts.weights_messages``); the reply format
         is a reasoning string then one number per ``w_<display>`` key the report lists (read
         from the report itself, so aliases after a semantic shift apply). Cached by prompt
         (:meth:`forget_weights` drops a reply that did not parse); a failure raises
         :class:`BackendError` (the board's bridge retries) and counts toward the breaker."""
-        msgs = [{"role": "user", "content": prompt}]
+        msgs = self._weights_messages(prompt)
         with self._lock:
             key = PromptCache.key(self.client.model, msgs)
             hit = self.cache.get(key)
@@ -468,7 +496,7 @@ class LLMBackend(Backend):
                 rec.error = "backend error: the circuit breaker is open"
                 self._record(rec)
                 raise BackendError("the backend's circuit breaker is open")
-            fmt = weights_format(prompt)
+            fmt = weights_format(prompt, scaffold=self.s.scaffold)
             self.counters["queries"] += 1
             self.counters["weight_queries"] += 1
             t0 = time.perf_counter()
@@ -490,9 +518,13 @@ class LLMBackend(Backend):
             self.cache.put(key, {"text": raw})
             return raw, False
 
+    def _weights_messages(self, prompt: str) -> list[dict]:
+        return prompts.weights_messages(self.spec, prompt, dag=self.s.weights_dag,
+                                        display_names=self.display_names)  # fmt: skip
+
     def forget_weights(self, prompt: str) -> None:
         with self._lock:
-            key = PromptCache.key(self.client.model, [{"role": "user", "content": prompt}])
+            key = PromptCache.key(self.client.model, self._weights_messages(prompt))
             self.cache.data.pop(key, None)
 
     def close(self) -> None:
@@ -696,11 +728,14 @@ def make_client(kind: str, s: CommanderConfig) -> ChatClient:
 _WEIGHT_KEY = re.compile(r'^\s*"(w_[^"]+)":\s*<float', re.M)
 
 
-def weights_format(prompt: str) -> ReplyFormat:
+def weights_format(prompt: str, *, scaffold: bool = False) -> ReplyFormat:
     """The weights reply of a situation report: a reasoning string, then one number per
-    ``w_<display>`` key the report lists (read from the report itself, so aliases apply)."""
-    keys = _WEIGHT_KEY.findall(prompt)
-    return ReplyFormat((("reasoning", TEXT, ()), *((k, NUMBER, ()) for k in keys)))
+    ``w_<display>`` key the report lists (read from the report itself, so aliases apply). With
+    ``scaffold`` the reasoning is ``key status logit; ...`` per key (hf: keys fixed, statuses
+    and logits chosen) and each number field is the logit its line chose."""
+    keys = tuple(_WEIGHT_KEY.findall(prompt))
+    reasoning = ("reasoning", STATUSES, keys) if scaffold else ("reasoning", TEXT, ())
+    return ReplyFormat((reasoning, *((k, NUMBER, ()) for k in keys)))
 
 
 # ---- from a config ---------------------------------------------------------------------------
@@ -717,7 +752,9 @@ def settings_from_config(cfg) -> LLMSettings:
     c = cfg.commander
     return LLMSettings(
         reflection=cfg.hrl.reflection, stale_steps=cfg.hrl.stale_steps, fallback=c.fallback,
-        repair=c.repair, constrain=c.constrain, timeout_s=c.timeout_s, cache_size=c.cache_size,
+        repair=c.repair, constrain=c.constrain, scaffold=c.scaffold, weights_dag=c.weights_dag,
+        timeout_s=c.timeout_s,
+        cache_size=c.cache_size,
         cache_path=c.cache_path, cache_invalid=c.cache_invalid, breaker_failures=c.breaker_failures,
         breaker_cooldown_s=c.breaker_cooldown_s, breaker_max_cooldown_s=c.breaker_max_cooldown_s,
     )  # fmt: skip

@@ -78,6 +78,34 @@ def system_prompt(spec: WorldSpec, display_names: Mapping[str, str] | None = Non
     )
 
 
+def weights_system_prompt(spec: WorldSpec, display_names: Mapping[str, str] | None = None) -> str:
+    """The world's rules for a Mixing Board weight query (``commander.weights_dag``): the DAG
+    as the HRL system prompt shows it, each subtask at its target (``w_<target>`` is that
+    target's weight). The situation report (5.4) does not show the DAG: on the thesis world a
+    model may know that wood comes before a pickaxe, but on a world it never saw it cannot tell
+    a trap from the frontier, or the frontier from the layer after it, without this turn."""
+    goal = ", ".join(spec.goal_subtasks)
+    return "\n".join(
+        [
+            f"You set the reward weights of {spec.n_agents} cooperative agents in a crafting "
+            f"grid-world. The team shares one inventory. The goal is: {goal}.",
+            "Dependency DAG (a subtask can start only when its needs are in the inventory; "
+            "each is done at a target, and w_<target> is that target's weight):",
+            *dag_lines(spec, display_names),
+        ]
+    )
+
+
+def weights_messages(spec: WorldSpec, report: str, *, dag: bool,
+                     display_names: Mapping[str, str] | None = None) -> list[dict]:  # fmt: skip
+    """The chat of a weight query: the report as the user turn, after the DAG's system turn
+    when ``dag`` (``commander.weights_dag``)."""
+    user = {"role": "user", "content": report}
+    if not dag:
+        return [user]
+    return [{"role": "system", "content": weights_system_prompt(spec, display_names)}, user]
+
+
 def _status(spec: WorldSpec, option: int, trigger: int) -> str:
     name = spec.options[option].name
     if trigger == Trigger.SUCCESS:
