@@ -30,6 +30,7 @@ EMA_MODES = ("per_update", "per_reply")
 KL_GUARDS = ("minibatch", "epoch_mean")
 """``ppo.kl_guard`` values."""
 KL_ESTIMATORS = ("k3", "k1")
+ADAM_IMPLS = ("for_loop", "foreach", "fused")
 """``ppo.kl_estimator`` values."""
 
 
@@ -184,6 +185,11 @@ class PPOConfig:
     'on', 'off', or 'auto' = on where the CPU has native bf16 (AVX512-BF16/AMX), ~1.3x faster updates."""
     torch_threads: int = 2
     """torch.set_num_threads for the learner."""
+    adam: str = "for_loop"
+    """Adam's implementation (and the gradient clip's): 'for_loop' (what torch picks on a CPU:
+    one set of ops per parameter tensor), 'foreach' (multi-tensor ops, also for the clip) or
+    'fused' (one fused kernel per step; the clip as foreach). The same update up to float
+    rounding; what each buys is measured in docs/benchmarks.md (issue 21)."""
     compile: bool = False
     """torch.compile each minibatch's loss, forward and backward (TorchInductor: needs a C++
     compiler at run time, which the images lack; the first update pays the compile). Off by
@@ -366,6 +372,8 @@ class TrainConfig:
             (self.ppo.bf16 in ("auto", "on", "off"), "ppo.bf16", "must be 'auto', 'on' or 'off'"),
             (self.ppo.kl_guard in KL_GUARDS, "ppo.kl_guard",
              f"must be 'minibatch' or 'epoch_mean', got {self.ppo.kl_guard!r}"),
+            (self.ppo.adam in ADAM_IMPLS, "ppo.adam",
+             f"must be one of {', '.join(ADAM_IMPLS)}, got {self.ppo.adam!r}"),
             (self.ppo.kl_estimator in KL_ESTIMATORS, "ppo.kl_estimator",
              f"must be 'k3' or 'k1', got {self.ppo.kl_estimator!r}"),
             (self.hrl.staleness in ("fixed", "progress"), "hrl.staleness", "must be 'fixed' or 'progress'"),

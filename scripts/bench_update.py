@@ -29,6 +29,8 @@ VARIANTS: dict[str, dict] = {
     "default": {},
     "tanh_torch": {"activation": "tanh_torch"},  # torch.tanh instead of the sigmoid form
     "bf16_off": {"bf16": "off"},
+    "adam_foreach": {"adam": "foreach"},  # multi-tensor Adam and clip
+    "adam_fused": {"adam": "fused"},  # one fused Adam kernel, foreach clip
     "compile": {"compile": True},  # torch.compile of the minibatch loss (needs a C++ compiler)
     "compile_tanh_torch": {"compile": True, "activation": "tanh_torch"},  # Inductor's own tanh
 }

@@ -464,3 +464,24 @@ def test_the_compiled_loss_is_the_eager_loss():
             torch.testing.assert_close(g_c, g_e, rtol=1e-3, atol=1e-5)
     stats = comp.update(ro)  # a whole update runs on the compiled loss
     assert stats["epochs_run"] >= 1 and math.isfinite(stats["policy_loss"])
+
+
+def test_the_adam_implementations_make_the_same_update():
+    """ppo.adam picks torch's for-loop (the CPU default), foreach or fused Adam (and the clip's
+    foreach): after one update from the same start on the same rollout the networks agree
+    to float rounding. An unknown name is refused."""
+    cfg = small_cfg(bf16="off")
+    base = MAPPOLearner(SPEC, cfg.ppo, seed=0)
+    ro = collect(base, cfg)
+    states = {}
+    for impl in ("for_loop", "foreach", "fused"):
+        learner = MAPPOLearner(SPEC, dataclasses.replace(cfg.ppo, adam=impl), seed=0)
+        learner.update(copy.deepcopy(ro))
+        states[impl] = [p.detach().clone() for p in learner.params]
+    start = [p.detach() for p in MAPPOLearner(SPEC, cfg.ppo, seed=0).params]
+    assert any(not torch.equal(a, b) for a, b in zip(states["for_loop"], start, strict=True))
+    for impl in ("foreach", "fused"):
+        for a, b in zip(states["for_loop"], states[impl], strict=True):
+            assert torch.allclose(a, b, atol=1e-5), impl
+    with pytest.raises(ValueError, match=r"ppo\.adam"):
+        MAPPOLearner(SPEC, PPOConfig(adam="sgd"))

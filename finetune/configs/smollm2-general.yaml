@@ -25,6 +25,8 @@ dataset_heldout: 4           # held-out worlds generated with the heldout vocabu
 dataset_thesis: heldout      # never in training
 dataset_states_per_world: 32
 dataset_kinds: [options, weights]
+dataset_weights_dag: true    # weights examples start with the DAG's system turn (commander.weights_dag);
+                             # the kept adapter (finetune/adapters/smollm2-general) predates it: report alone
 dataset_seed: 0
 dataset_dag_check: named
 load_in_4bit: false

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dagcraft.config import KL_ESTIMATORS, KL_GUARDS, PPOConfig
+from dagcraft.config import ADAM_IMPLS, KL_ESTIMATORS, KL_GUARDS, PPOConfig
 from dagcraft.layout import N_ACTIONS, obs_from_state
 from dagcraft.nets import Actor, Critic
 from dagcraft.rollout import Rollout
@@ -86,6 +86,8 @@ class MAPPOLearner:
         if ppo.kl_estimator not in KL_ESTIMATORS:
             raise ValueError(f"ppo.kl_estimator must be one of {', '.join(KL_ESTIMATORS)}, "
                              f"got {ppo.kl_estimator!r}")  # fmt: skip
+        if ppo.adam not in ADAM_IMPLS:
+            raise ValueError(f"ppo.adam must be one of {', '.join(ADAM_IMPLS)}, got {ppo.adam!r}")
         self.spec, self.cfg, self.obs_mode = spec, ppo, obs_mode
         torch.manual_seed(seed)
         self.n_opt = len(spec.options)
@@ -94,7 +96,10 @@ class MAPPOLearner:
         critic_in = spec.state_dim + spec.n_agents * self.n_opt
         self.critic = Critic(critic_in, spec.n_agents, ppo.critic_hidden, ppo.activation)
         self.params = [*self.actor.parameters(), *self.critic.parameters()]
-        self.optimizer = torch.optim.Adam(self.params, lr=ppo.lr, eps=1e-5)
+        impl = {"for_loop": {"foreach": False}, "foreach": {"foreach": True},
+                "fused": {"fused": True}}[ppo.adam]  # fmt: skip
+        self.optimizer = torch.optim.Adam(self.params, lr=ppo.lr, eps=1e-5, **impl)
+        self._clip_foreach = ppo.adam != "for_loop"
         self.gen = torch.Generator().manual_seed(seed + 1)
         self.version = 0  # policy version: +1 per update
         self.updates = 0
@@ -186,7 +191,7 @@ class MAPPOLearner:
                 pg_l, v_l, ent = mb_pg, mb_v, mb_ent  # the losses of the last step taken
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
+                nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm, foreach=self._clip_foreach)
                 self.optimizer.step()
             kls.extend(epoch_kls)
             epochs_run += 1  # an epoch the minibatch guard ended counts as run
