@@ -50,7 +50,7 @@ from dagcraft.services.commander.oracle import oracle_plan
 from dagcraft.world import WorldSpec, load_world
 
 TRIGGER_NAMES = {Trigger.NONE: "working", Trigger.SUCCESS: "finished", Trigger.STALE: "stale"}
-DAG_CHECKS = ("named", "checklist", "inventory", "feasible")
+DAG_CHECKS = ("named", "checklist", "inventory", "feasible", "plan")
 
 
 @dataclass
@@ -80,7 +80,10 @@ class DatasetConfig:
     ``inventory`` restates the nine values, then the feasible list; ``feasible`` names the
     feasible options only (the thesis's one sentence). SmolLM2-135M learned the format, not
     the decisions, with ``feasible``; copied the values but mapped them to options badly with
-    ``inventory``; reached 94.2% with ``checklist`` and 100% with ``named`` (docs/finetune.md)."""
+    ``inventory``; reached 94.2% with ``checklist`` and 100% with ``named`` (docs/finetune.md).
+    ``plan`` is ``named`` followed by the oracle's allocation written step by step
+    (:func:`plan_text`): across worlds a model that reads the checklist right still has to
+    allocate, and ``named`` goes from the feasible list straight to the options."""
 
     def validate(self) -> None:
         checks = [
@@ -169,6 +172,8 @@ def dag_check_text(spec: WorldSpec, bits: int, style: str = "named") -> str:
     if style == "inventory":
         held = ", ".join(f"{k}: {v}" for k, v in spec.inventory_dict(bits).items())
         return f"{held}. Feasible: {names}."
+    if style == "plan":
+        return f"{dag_check_text(spec, bits, 'named')} {plan_text(spec, bits)}"
     if style not in ("checklist", "named"):
         raise ValueError(f"dag_check: unknown style {style!r} (allowed: {', '.join(DAG_CHECKS)})")
     inv = spec.inventory_dict(bits)
@@ -184,6 +189,50 @@ def dag_check_text(spec: WorldSpec, bits: int, style: str = "named") -> str:
             verdict = f"ready {s.option}" if style == "named" else "ready"
         steps.append(f"{s.produces} 0{' needs' + needs if needs else ''} {verdict}")
     return f"{'; '.join(steps)}. Feasible: {names}."
+
+
+def plan_text(spec: WorldSpec, bits: int) -> str:
+    """The oracle's allocation (``oracle.oracle_plan``) for the inventory ``bits``, one step
+    per feasible subtask in topological order, then the agents left over:
+
+        Plan: MINE_IRON by 0 1 free 0 1 -> 0; BUILD_BRIDGE not needed; CRAFT_SWORD by 0 1 x2
+        free 1 -> wait. Rest: 1 joins MINE_IRON.
+
+    A step names the subtask's responsible agents (the system prompt's "by agent ..."), how
+    many must work together (``x2``), the agents still free and the ones it takes (``wait``:
+    too few free for it); ``not needed``: the goal does not need its item now (a trap, or a
+    prerequisite of an item already had). When no agent is left the walk stops (``all
+    busy``). An agent left over joins the first subtask taken that it is responsible for, or
+    idles. Every word is one lookup in the prompt or in the steps before it; the options that
+    follow in the reply are the plan's (a test checks it equals the oracle's on every
+    reachable state of the suite's worlds)."""
+    order = [spec.subtask_by_name[n] for n in spec.topo_order]
+    available = spec.available(bits)
+    needed = spec.still_needed(bits)
+    free = list(range(spec.n_agents))
+    taken, steps = [], []
+    for s in (s for s in order if s in available):
+        if not free:
+            steps.append("all busy")
+            break
+        if s.name not in needed:
+            steps.append(f"{s.option} not needed")
+            continue
+        eligible = [a for a in s.agents if a in free]
+        by = " ".join(str(a) for a in s.agents)
+        times = f" x{s.agents_required}" if s.agents_required > 1 else ""
+        got = eligible[: s.agents_required] if len(eligible) >= s.agents_required else []
+        step = f"{s.option} by {by}{times} free {' '.join(str(a) for a in free)} -> "
+        steps.append(step + (" ".join(str(a) for a in got) if got else "wait"))
+        if got:
+            taken.append(s)
+            free = [a for a in free if a not in got]
+    rest = []
+    for a in free:
+        joined = next((s for s in taken if a in s.agents), None)
+        rest.append(f"{a} joins {joined.option}" if joined is not None else f"{a} idle")
+    text = f"Plan: {'; '.join(steps) or 'nothing to do'}."
+    return text + (f" Rest: {'; '.join(rest)}." if rest else "")
 
 
 def diagnosis_text(spec: WorldSpec, option: int, bits: int) -> str:
