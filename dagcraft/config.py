@@ -283,12 +283,14 @@ class CommanderConfig:
     constrain: str = "names"
     """What the reply format allows per agent: 'names' (any option; the DAG is checked after, as
     the thesis's LLM was free to hallucinate) or 'feasible' (only DAG-feasible options)."""
-    scaffold: bool = False
+    scaffold: str = "off"
     """hf: write the reasoning fields as the fine-tuning data's checklists (docs/finetune.md,
-    "Scaffolded decoding"): the names (items, needs, options, weight keys) come from the world
-    and the report, in order; every count, status and logit is the model's choice, and each
-    weights number is the logit its own line chose. For an adapter trained on those replies
-    (smollm2-general); a model that never saw the form gains nothing from it."""
+    "Scaffolded decoding"): 'named' (the data's ``named`` dag_check) or 'plan' (``plan``: the
+    allocation trace follows, and each agent's option is the one its trace gave), 'off'. The
+    names (items, needs, options, agents, weight keys) come from the world and the report, in
+    order; every count, status, take and logit is the model's choice, and each weights number
+    is the logit its own line chose. For an adapter trained on those replies; a model that
+    never saw the form gains nothing from it."""
     weights_dag: bool = True
     """A Mixing Board weight query's chat starts with a system turn that shows the world's DAG
     (``prompts.weights_system_prompt``), before the situation report. The thesis's report
@@ -383,6 +385,8 @@ class TrainConfig:
              "must be 'previous' or 'oracle'"),
             (self.commander.constrain in ("names", "feasible"), "commander.constrain",
              "must be 'names' or 'feasible'"),
+            (self.commander.scaffold in ("off", "named", "plan"), "commander.scaffold",
+             f"must be 'off', 'named' or 'plan', got {self.commander.scaffold!r}"),
             (self.commander.json_mode in ("schema", "object", "none"), "commander.json_mode",
              "must be 'schema', 'object' or 'none'"),
             (self.commander.scripted_policy in ("hierarchy", "frontier"),

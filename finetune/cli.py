@@ -69,8 +69,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--per-world", type=int, default=None, metavar="N",
                    help="N examples per world, seeded and stratified by kind and phase")  # fmt: skip
     q.add_argument("--seed", type=int, default=0, help="seed of the worlds' examples and samples")
-    q.add_argument("--weights-prompt", choices=WEIGHTS_PROMPTS, default="dag",
-                   help="with --worlds: the weights examples' prompt (as finetune dataset)")  # fmt: skip
+    q.add_argument("--weights-prompt", choices=WEIGHTS_PROMPTS, default=None,
+                   help="with --worlds: the weights examples' prompt (as finetune dataset; "
+                        "default: the adapter's data's)")  # fmt: skip
     q.add_argument("--json", action="store_true",
                    help="print one JSON object last: exact match overall and per world")  # fmt: skip
     q.add_argument("--text-tokens", type=int, default=None,
@@ -141,7 +142,8 @@ def run(args: argparse.Namespace) -> int:
             modes=modes, include_base=not args.no_base, out=args.out, threads=args.threads,
             per_phase=args.per_phase, base_report=args.base_report, worlds=args.worlds,
             per_world=args.per_world, seed=args.seed, text_tokens=args.text_tokens,
-            max_new_tokens=args.max_new_tokens, weights_dag=args.weights_prompt == "dag",
+            max_new_tokens=args.max_new_tokens,
+            weights_dag=None if args.weights_prompt is None else args.weights_prompt == "dag",
         )  # fmt: skip
         print_table(report)
         if args.json:

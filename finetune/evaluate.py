@@ -57,8 +57,9 @@ log = logging.getLogger("dagcraft.finetune")
 
 MODES = ("constrained", "greedy", "feasible", "scaffold", "scripted")
 MODEL_MODES = MODES[:3]
-"""The modes a model decodes in by default; ``scaffold`` (the commander's ``scaffold: true``)
-is asked for by name, ``scripted`` is the labellers' own reply (no model)."""
+"""The modes a model decodes in by default; ``scaffold`` (the commander's ``scaffold``, in the
+style of the adapter's data: ``named`` or ``plan``) is asked for by name, ``scripted`` is the
+labellers' own reply (no model)."""
 
 
 def adapter_meta(adapter: str | Path | None) -> dict:
@@ -84,7 +85,7 @@ longest checklist (the ``named`` style, an SOA-corrupted inventory) is ~140 Smol
 
 
 def reply_segments(spec: WorldSpec, *, reflection: bool, text_tokens: int = TEXT_TOKENS,
-                   bits: int | None = None, scaffold: bool = False):  # fmt: skip
+                   bits: int | None = None, scaffold: str = "off"):  # fmt: skip
     """The constrained template of a reply, exactly the hf backend's
     (``llm.assignment_format`` + ``llm.constrained_segments``): the dataset's keys in its order,
     free text for reasoning keys, a choice of option names (with ``bits``: only the options the
@@ -168,7 +169,7 @@ class _Scorer:
         return self._decoder
 
     def constrained(self, messages: list[dict], reflection: bool, bits: int | None = None,
-                    scaffold: bool = False) -> str:  # fmt: skip
+                    scaffold: str = "off") -> str:  # fmt: skip
         segs = reply_segments(self.spec, reflection=reflection, bits=bits,
                               text_tokens=self.text_tokens, scaffold=scaffold)  # fmt: skip
         return self.decoder.render(messages[:-1], segs)
@@ -182,12 +183,12 @@ class _Scorer:
 
 
 OUTCOMES = ("match", "wrong", "infeasible", "unparseable")
-TEXT_TOKENS_WORLDS = 320
+TEXT_TOKENS_WORLDS = 384
 """Free-text budget per reasoning key across worlds: a 14-item world's checklist runs longer
-than the thesis world's."""
-GREEDY_TOKENS = {"options": 320, "weights": 256}
+than the thesis world's (up to ~290 SmolLM2 tokens with the ``plan`` trace)."""
+GREEDY_TOKENS = {"options": 400, "weights": 256}
 """New tokens of a plain ``generate()`` reply across worlds, per query kind (the longest
-dataset replies: ~260 and ~190 SmolLM2 tokens)."""
+dataset replies: ~260 and ~190 SmolLM2 tokens; ~340 options with the ``plan`` trace)."""
 GREEDY_TOKENS_ONE_WORLD = 240
 """The same for one world's dataset (the thesis world's replies are shorter)."""
 
@@ -347,12 +348,13 @@ def _spec_for(meta: Mapping, spec: WorldSpec | None, specs: Mapping[str, WorldSp
 def score_model(model, tok, spec: WorldSpec | None, records: Sequence[dict], train_bits: set[int],
                 modes: Sequence[str], label: str = "", *, specs: Mapping[str, WorldSpec] | None = None,
                 train_worlds: set[str] = frozenset(), text_tokens: int | None = None,
-                max_new_tokens: int | None = None) -> dict:  # fmt: skip
+                max_new_tokens: int | None = None, scaffold_style: str = "named") -> dict:  # fmt: skip
     """Every metric for one model over ``records`` (dataset lines with their meta); ``specs``
     gives each world's spec by name (records across worlds), ``spec`` the one world's.
     ``text_tokens``: the constrained free-text budget per reasoning key (default
     :data:`TEXT_TOKENS`, across worlds :data:`TEXT_TOKENS_WORLDS`); ``max_new_tokens``: the
-    greedy replies' (default :data:`GREEDY_TOKENS`)."""
+    greedy replies' (default :data:`GREEDY_TOKENS`); ``scaffold_style``: the ``scaffold`` mode's
+    (``named`` or ``plan``, the dag_check style the model was trained on)."""
     from tqdm import tqdm
 
     specs = specs or {}
@@ -382,8 +384,9 @@ def score_model(model, tok, spec: WorldSpec | None, records: Sequence[dict], tra
                 text = scorer.constrained_weights(msgs, scaffold=mode == "scaffold")
             else:  # constrained/scaffold (any option name) or feasible (the DAG's options)
                 bits = meta["bits"] if mode == "feasible" else None
+                style = scaffold_style if mode == "scaffold" else "off"
                 text = scorer.constrained(msgs, bool(meta["reflection_prompt"]), bits,
-                                          scaffold=mode == "scaffold")  # fmt: skip
+                                          scaffold=style)  # fmt: skip
             row[mode] = {"reply": text, "outcome": outcome(w, text, meta),
                          "reasoning": reasoning_match(text, msgs[-1]["content"])}  # fmt: skip
         decoder = scorer._decoder
@@ -502,14 +505,16 @@ def sample_per_world(records: Sequence[dict], n: int, seed: int = 0) -> list[dic
 
 
 def world_records(directory: str | Path, *, seed: int = 0, states_per_world: int = 32,
-                  weights_dag: bool = True) -> tuple[list[dict], dict[str, WorldSpec]]:  # fmt: skip
+                  weights_dag: bool = True,
+                  dag_check: str = "named") -> tuple[list[dict], dict[str, WorldSpec]]:  # fmt: skip
     """The examples of every world file in ``directory`` (both kinds, drawn as the dataset
     draws a world's; ``weights_dag``: as ``WorldsConfig.weights_dag``), and the specs by
     name. Any valid world file works."""
     from dagcraft.finetune.multiworld import World, WorldsConfig, generator_origin, is_thesis
     from dagcraft.finetune.multiworld import world_examples as examples_of
 
-    cfg = WorldsConfig(seed=seed, states_per_world=states_per_world, weights_dag=weights_dag)
+    cfg = WorldsConfig(seed=seed, states_per_world=states_per_world, weights_dag=weights_dag,
+                       dag_check=dag_check)  # fmt: skip
     records: list[dict] = []
     specs: dict[str, WorldSpec] = {}
     files = sorted(Path(directory).glob("*.yaml"))
@@ -537,11 +542,13 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
              base_report: str | Path | None = None,
              worlds: str | Path | None = None, per_world: int | None = None,
              seed: int = 0, text_tokens: int | None = None,
-             max_new_tokens: int | None = None, weights_dag: bool = True) -> dict:  # fmt: skip
+             max_new_tokens: int | None = None, weights_dag: bool | None = None) -> dict:  # fmt: skip
     """Score the base model and/or the adapter on ``val.jsonl`` (or a per-phase subset), or on
     the worlds of the folder ``worlds`` (``per_world`` examples of each); write and return the
     report. ``base_report`` reuses the base model's scores from an earlier run. The
-    ``scripted`` mode scores the labellers (no model needed)."""
+    ``scripted`` mode scores the labellers (no model needed). With ``worlds``, the examples are
+    drawn in the adapter's data style (its ``dataset_dag_check``; its ``dataset_weights_dag``,
+    false for an adapter whose config predates it) unless ``weights_dag`` says otherwise."""
     from dagcraft.finetune.multiworld import load_dataset_worlds, train_world_names
 
     for m in modes:
@@ -552,9 +559,14 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
     base = base or meta.get("base_model") or "smollm2"
     cfg = meta.get("config") or {}
     train_data = default_data_dir(meta)
+    style = cfg.get("dataset_dag_check") or "named"
+    scaffold_style = "plan" if style == "plan" else "named"
+    if weights_dag is None:  # an adapter trained before the setting saw the report alone
+        weights_dag = bool(cfg.get("dataset_weights_dag", not meta))
     spec: WorldSpec | None = None
     if worlds is not None:
-        records, specs = world_records(worlds, seed=seed, weights_dag=weights_dag)
+        records, specs = world_records(worlds, seed=seed, weights_dag=weights_dag,
+                                       dag_check=style)  # fmt: skip
         data_dir = None
     else:
         data_dir = Path(data) if data else train_data
@@ -577,6 +589,7 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
                     "worlds": str(worlds) if worlds is not None else None,
                     "world_names": names, "per_world": per_world, "seed": seed,
                     "text_tokens": text_tokens, "max_new_tokens": max_new_tokens,
+                    "scaffold_style": scaffold_style, "weights_dag": weights_dag,
                     "n": len(records), "modes": list(modes), "models": {}}  # fmt: skip
     runs = ([("base", None)] if include_base or adapter is None else []) + (
         [("adapter", adapter)] if adapter else []
@@ -617,7 +630,8 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
                                                  model_modes, name, specs=specs,
                                                  train_worlds=train_worlds,
                                                  text_tokens=text_tokens,
-                                                 max_new_tokens=max_new_tokens)  # fmt: skip
+                                                 max_new_tokens=max_new_tokens,
+                                                 scaffold_style=scaffold_style)  # fmt: skip
             del model
     if "scripted" in modes:
         report["models"]["scripted"] = score_scripted(spec, records, train_bits, specs=specs,

@@ -19,6 +19,7 @@ from dagcraft.finetune.tiny import build_tiny_model
 from dagcraft.services.commander import hf
 from dagcraft.services.commander.llm import (
     CHECKLIST,
+    PLANNED,
     STATUSES,
     HFClient,
     LLMBackend,
@@ -78,22 +79,58 @@ def follow(target: str):
     return answer
 
 
+def _check(spec, plan: bool = False) -> hf.Checklist:
+    return hf.Checklist(checklist_items(spec), spec.n_agents, spec.idle_option, plan=plan)
+
+
 @pytest.mark.parametrize("spec", [THESIS, _generated()], ids=["thesis", "generated"])
 def test_the_checklist_scaffold_writes_the_datasets_checklist_for_every_state(spec):
-    items = checklist_items(spec)
     states = list(spec.reachable_inventories())
     assert states
     for bits in states:
         target = dag_check_text(spec, bits, "named")
-        assert drive(hf.checklist_steps(items), follow(target)) == target
+        assert drive(hf.checklist_steps(_check(spec)), follow(target)) == target
+
+
+@pytest.mark.parametrize("spec", [THESIS, _generated(), _generated(traps=2)],
+                         ids=["thesis", "generated", "traps"])  # fmt: skip
+def test_the_plan_scaffold_writes_the_trace_and_the_oracles_options(spec):
+    """Led by the label's choices, the plan scaffold writes the dataset's ``plan`` text, and
+    the options it copies into the agents' fields are the oracle's plan."""
+    from dagcraft.services.commander.oracle import oracle_plan
+
+    for bits in spec.reachable_inventories():
+        target = dag_check_text(spec, bits, "plan")
+        copies: dict[str, str] = {}
+        assert drive(hf.checklist_steps(_check(spec, plan=True), copies), follow(target)) == target
+        plan = oracle_plan(spec, bits)
+        assert copies == {f"agent_{a}_option": spec.options[o].name for a, o in enumerate(plan)}
+
+
+def test_the_plan_scaffold_copies_the_models_own_plan_right_or_wrong():
+    """A model that calls everything ready and needed gets what its trace says, not the
+    oracle's plan: the fields are its decisions."""
+    spec = THESIS
+    copies: dict[str, str] = {}
+    pick = {" 0": " 0", " blocked": " ready", " not needed": " by"}
+
+    def answer(_, choices):
+        return next((pick[c] for c in choices if c in pick), choices[-1])
+
+    text = drive(hf.checklist_steps(_check(spec, plan=True), copies), answer)
+    first = spec.subtask_by_name[spec.topo_order[0]].option
+    assert f"Plan: {first} by" in text  # everything was called ready, the walk starts there
+    assert set(copies) == {f"agent_{a}_option" for a in range(spec.n_agents)}
+    assert copies["agent_0_option"] != spec.idle_option
 
 
 def test_the_checklist_scaffold_lists_as_feasible_what_the_model_marked_ready():
     """The "Feasible" list is the model's own verdicts, right or wrong."""
     items = checklist_items(THESIS)
-    text = drive(hf.checklist_steps(items), lambda _, choices: choices[-1])  # all 1: all done
+    check = _check(THESIS)
+    text = drive(hf.checklist_steps(check), lambda _, choices: choices[-1])  # all 1: all done
     assert text.endswith("Feasible: none (all done).") and "needs" not in text
-    text = drive(hf.checklist_steps(items), lambda _, c: " ready" if " ready" in c else " 0")
+    text = drive(hf.checklist_steps(check), lambda _, c: " ready" if " ready" in c else " 0")
     readies = re.findall(r" ready (\w+)", text)
     assert len(readies) == len(items)  # it called everything ready, so everything is listed
     assert text.endswith(f"Feasible: {', '.join(readies)}.")
@@ -115,9 +152,17 @@ def test_the_statuses_scaffold_writes_the_frontier_reasoning_and_its_numbers():
 def test_formats_carry_the_scaffold_only_when_asked():
     fmt = assignment_format(THESIS, reflection=True)
     assert all(kind != CHECKLIST for _, kind, _ in fmt.fields)
-    fmt = assignment_format(THESIS, reflection=True, scaffold=True)
+    fmt = assignment_format(THESIS, reflection=True, scaffold="named")
     (field,) = [f for f in fmt.fields if f[1] == CHECKLIST]
-    assert field[0] == "dag_check" and field[2] == checklist_items(THESIS)
+    assert field[0] == "dag_check" and field[2] == (_check(THESIS),)
+    plan = assignment_format(THESIS, reflection=False, scaffold="plan")
+    assert [k for k, kind, _ in plan.fields if kind == PLANNED] == [
+        "agent_0_option",
+        "agent_1_option",
+    ]
+    assert plan.schema()["properties"]["agent_0_option"]["enum"][0] == THESIS.options[0].name
+    with pytest.raises(ValueError, match="scaffold must be one of"):
+        assignment_format(THESIS, reflection=False, scaffold="yes")
     assert fmt.schema()["properties"]["dag_check"] == {"type": "string"}  # servers: a string
     report = _report(THESIS)
     wfmt = weights_format(report, scaffold=True)
@@ -128,9 +173,13 @@ def test_formats_carry_the_scaffold_only_when_asked():
 
 def test_the_setting_reaches_the_backend():
     cfg = TrainConfig()
-    assert settings_from_config(cfg).scaffold is False
-    cfg.commander.scaffold = True
-    assert settings_from_config(cfg).scaffold is True
+    assert settings_from_config(cfg).scaffold == "off"
+    cfg.commander.scaffold = "plan"
+    assert settings_from_config(cfg).scaffold == "plan"
+    cfg.validate()
+    cfg.commander.scaffold = True  # a YAML `true`
+    with pytest.raises(ValueError, match=r"commander\.scaffold"):
+        cfg.validate()
 
 
 @pytest.fixture(scope="module")
@@ -143,8 +192,8 @@ def test_a_tiny_model_under_the_scaffold_writes_the_worlds_names_and_its_numbers
     order, each reply parses, and a weights reply's numbers are the logits its reasoning
     wrote."""
     spec = _generated()
-    settings = LLMSettings(repair=False, scaffold=True)
-    backend = LLMBackend(spec, HFClient(CommanderConfig(model=tiny, scaffold=True)), settings)
+    settings = LLMSettings(repair=False, scaffold="named")
+    backend = LLMBackend(spec, HFClient(CommanderConfig(model=tiny)), settings)
     from dagcraft.contracts import State, Trigger
 
     st = State(0, (spec.idle_index,) * spec.n_agents, (Trigger.STALE,) * spec.n_agents)
@@ -152,7 +201,7 @@ def test_a_tiny_model_under_the_scaffold_writes_the_worlds_names_and_its_numbers
     (rec,) = [r for r in backend.drain_records() if r.kind == "assignment"]
     check = json.loads(rec.raw_reply)["dag_check"]
     steps = re.findall(r"(?:^|; )(\w+) [01]", check)
-    assert steps == [item for item, _, _ in checklist_items(spec)]
+    assert steps == [item for item, *_ in checklist_items(spec)]
     report = _report(spec)
     text, _ = backend.ask_weights(report)
     obj = json.loads(text)
@@ -174,8 +223,10 @@ def test_scaffold_decoding_feeds_exactly_the_training_texts_tokens():
     tok = AutoTokenizer.from_pretrained(str(hf.smollm2_dir()))
     spec = _generated(traps=2)
     world = World(spec, "heldout", 7, "heldout", "generated")
-    records = world_examples(world, WorldsConfig(states_per_world=6))
-    assert {r["meta"]["kind"] for r in records} == {"options", "weights"}
+    records = [(r, "named") for r in world_examples(world, WorldsConfig(states_per_world=6))]
+    records += [(r, "plan") for r in world_examples(world, WorldsConfig(states_per_world=6, dag_check="plan"))
+                if r["meta"]["kind"] == "options"]  # fmt: skip
+    assert {r["meta"]["kind"] for r, _ in records} == {"options", "weights"}
 
     class Cache:
         def crop(self, n):
@@ -192,12 +243,12 @@ def test_scaffold_decoding_feeds_exactly_the_training_texts_tokens():
             logits[0, 0, self.full[len(self.fed)]] = 10.0
             return SimpleNamespace(logits=logits, cache=Cache())
 
-    for rec in records:
+    for rec, style in records:
         msgs, meta = rec["messages"], rec["meta"]
         full = tok.apply_chat_template(msgs, tokenize=True)
         full = list(full["input_ids"] if hasattr(full, "input_ids") or isinstance(full, dict) else full)  # fmt: skip
         if meta["kind"] == "options":
-            fmt = assignment_format(spec, reflection=meta["reflection_prompt"], scaffold=True)
+            fmt = assignment_format(spec, reflection=meta["reflection_prompt"], scaffold=style)
         else:
             fmt = weights_format(msgs[-2]["content"], scaffold=True)
         lm = TeacherLM(full)

@@ -187,6 +187,7 @@ class Segment:
     choices: tuple[str, ...] = ()
     max_tokens: int = 24
     items: tuple = ()
+    value_end: str = ""  # ``copy``: text after the copied value (an option's closing quote)
 
 
 # ---- scaffolds: the reasoning's structure from the world, its content from the model ------------
@@ -205,12 +206,24 @@ WEIGHT_STATUSES = (" trap", " locked", " mastered", " ready", " opening")
 WEIGHT_LOGITS = (" -3", " 0", " 1", " 3")
 
 
-def checklist_steps(items: Sequence[tuple[str, tuple[str, ...], str]]):
-    """The HRL checklist (``dag_check``, style ``named``) as scaffold steps. ``items``: (item,
-    needs, option) per subtask in topological order. Returns the options the model marked
-    ready, in order (the reply's "Feasible" list is theirs)."""
+@dataclass(frozen=True)
+class Checklist:
+    """What an assignment scaffold writes: ``items`` = (item, needs, option, agents, how many
+    together) per subtask in topological order; with ``plan`` the allocation trace follows
+    (``finetune.dataset.plan_text``) and the options fields are the plan's."""
+
+    items: tuple
+    n_agents: int
+    idle: str
+    plan: bool = False
+
+
+def checklist_steps(check: Checklist, copies: dict[str, str] | None = None):
+    """The HRL checklist (``dag_check``, style ``named``, or ``plan``) as scaffold steps. The
+    "Feasible" list is the options the model marked ready; with ``plan`` the trace walks them
+    (:func:`plan_steps`) and ``copies`` gets each agent's option."""
     ready: list[str] = []
-    for i, (item, needs, option) in enumerate(items):
+    for i, (item, needs, option, *_) in enumerate(check.items):
         yield ("lit", ("; " if i else "") + item)
         if (yield ("choice", CHECK_COUNTS)) == " 1":
             yield ("lit", " done")
@@ -224,7 +237,52 @@ def checklist_steps(items: Sequence[tuple[str, tuple[str, ...], str]]):
             ready.append(option)
             yield ("lit", f" {option}")
     yield ("lit", f". Feasible: {', '.join(ready) or 'none (all done)'}.")
-    return ready
+    if check.plan:
+        yield from plan_steps(check, ready, {} if copies is None else copies)
+
+
+def plan_steps(check: Checklist, ready: Sequence[str], copies: dict[str, str]):
+    """The allocation trace over the options the model marked ready: for each, the model
+    chooses ``not needed`` or ``by``; the responsible agents, the ``xN`` and the agents still
+    free are literals (the world's, and the bookkeeping of the model's own takes), then it
+    chooses ``wait`` or the first free responsible agents; each agent left over joins a
+    subtask taken that it is responsible for, or idles (its choice). The agents' options go
+    to ``copies`` (``agent_<i>_option``)."""
+    who = {opt: (agents, req) for _, _, opt, agents, req in check.items}
+    free = list(range(check.n_agents))
+    taken: list[str] = []
+    assign: dict[int, str] = {}
+    yield ("lit", " Plan:")
+    for i, opt in enumerate(ready):
+        sep = " " if i == 0 else "; "
+        if not free:
+            yield ("lit", f"{sep}all busy")
+            break
+        yield ("lit", f"{sep}{opt}")
+        if (yield ("choice", (" not needed", " by"))) == " not needed":
+            continue
+        agents, req = who[opt]
+        eligible = [a for a in agents if a in free]
+        got = eligible[:req] if len(eligible) >= req else []
+        times = f" x{req}" if req > 1 else ""
+        yield ("lit", f" {' '.join(map(str, agents))}{times} free {' '.join(map(str, free))} ->")
+        if got and (yield ("choice", (" wait", " " + " ".join(map(str, got))))) != " wait":
+            taken.append(opt)
+            assign.update(dict.fromkeys(got, opt))
+            free = [a for a in free if a not in got]
+        elif not got:
+            yield ("lit", " wait")
+    if not ready:
+        yield ("lit", " nothing to do")
+    yield ("lit", ".")
+    for i, a in enumerate(free):
+        yield ("lit", f" Rest: {a}" if i == 0 else f" {a}")  # the choice before ended with ";"
+        end = "." if i == len(free) - 1 else ";"
+        joins = [f" joins {o}{end}" for o in taken if a in who[o][0]]
+        chosen = yield ("choice", (*joins, f" idle{end}"))
+        assign[a] = chosen.split()[-1][:-1] if chosen.startswith(" joins") else check.idle
+    for a in range(check.n_agents):
+        copies[f"agent_{a}_option"] = assign.get(a, check.idle)
 
 
 def statuses_steps(keys: Sequence[str], numbers: dict[str, str]):
@@ -303,13 +361,15 @@ class ConstrainedDecoder:
                     rest = piece[len(carry) :] if piece.startswith(carry) else piece
                     self._carry = ""
                 self._tail += rest  # literals run together, encoded before the next choice
-            elif seg.kind == "copy":  # a scaffold's number: literal text joined to the next
-                piece = self._numbers.get(seg.value, "0")
+            elif seg.kind == "copy":  # a scaffold's number or option: literal text
+                piece = self._numbers.get(seg.value, seg.choices[0] if seg.choices else "0")
+                piece += seg.value_end
                 self._tail += piece
             elif seg.kind in ("checklist", "statuses"):
                 self._flush()
                 if seg.kind == "checklist":
-                    steps = checklist_steps(seg.items)
+                    (check,) = seg.items
+                    steps = checklist_steps(check, self._numbers)
                 else:
                     steps = statuses_steps(seg.items, self._numbers)
                 piece = self._scaffold(steps)
@@ -365,6 +425,10 @@ class ConstrainedDecoder:
                     text, lit = text + lit, ""
                 chosen = self._choose(tuple(value))
                 text += chosen
+                if chosen[-1:] in (".", ";") and self._texts[self._pending[-1]] == chosen[-1]:
+                    # a choice's last stop joins what follows (``.",`` is one token)
+                    self._pending.pop()
+                    text, lit = text[:-1], chosen[-1]
                 step = steps.send(chosen)
         except StopIteration:
             pass

@@ -48,9 +48,10 @@ from dagcraft.world import WorldSpec
 log = logging.getLogger("dagcraft.commander.llm")
 
 TEXT, CHOICE, NUMBER = "text", "choice", "number"
-CHECKLIST, STATUSES = "checklist", "statuses"
-"""Reasoning fields the hf decoder writes as a scaffold (``commander.scaffold``; ``hf.py``);
-to a schema-driven server they are plain strings."""
+CHECKLIST, STATUSES, PLANNED = "checklist", "statuses", "planned"
+"""Fields the hf decoder writes as a scaffold (``commander.scaffold``; ``hf.py``): reasoning
+(to a schema-driven server a plain string) and an option the plan trace chose (a choice)."""
+SCAFFOLDS = ("off", "named", "plan")
 
 
 class BackendError(RuntimeError):
@@ -66,7 +67,7 @@ class ReplyFormat:
     def schema(self) -> dict:
         props = {}
         for key, kind, choices in self.fields:
-            if kind == CHOICE:
+            if kind in (CHOICE, PLANNED):
                 props[key] = {"type": "string", "enum": list(choices)}
             elif kind == NUMBER:
                 props[key] = {"type": "number"}
@@ -91,6 +92,9 @@ def constrained_segments(fmt: ReplyFormat, text_tokens: int) -> list:
                 scaffolded.update(choices)
         elif kind == NUMBER and key in scaffolded:
             segs += [Segment("literal", f'{sep}"{key}": '), Segment("copy", value=key)]
+        elif kind == PLANNED:  # the option the plan trace gave this agent
+            segs += [Segment("literal", f'{sep}"{key}": "'),
+                     Segment("copy", value=key, choices=choices[-1:], value_end='"')]  # fmt: skip
         elif kind == TEXT:
             segs += [Segment("literal", f'{sep}"{key}": "'),
                      Segment("text", max_tokens=text_tokens), Segment("literal", '"')]  # fmt: skip
@@ -103,26 +107,36 @@ def constrained_segments(fmt: ReplyFormat, text_tokens: int) -> list:
     return segs
 
 
-def checklist_items(spec: WorldSpec) -> tuple[tuple[str, tuple[str, ...], str], ...]:
-    """(item, needs, option) per subtask in topological order: the names of the dag_check
-    checklist (``finetune.dataset.dag_check_text``) that a scaffold writes."""
+def checklist_items(spec: WorldSpec) -> tuple[tuple, ...]:
+    """(item, needs, option, agents, how many together) per subtask in topological order:
+    what the dag_check checklist (``finetune.dataset.dag_check_text``, ``named`` / ``plan``)
+    that a scaffold writes takes from the world."""
     order = [spec.subtask_by_name[n] for n in spec.topo_order]
-    return tuple((s.produces, tuple(s.requires), s.option) for s in order)
+    return tuple(
+        (s.produces, tuple(s.requires), s.option, tuple(s.agents), s.agents_required) for s in order
+    )
 
 
 def assignment_format(spec: WorldSpec, *, reflection: bool, bits: int | None = None,
-                      scaffold: bool = False) -> ReplyFormat:  # fmt: skip
+                      scaffold: str = "off") -> ReplyFormat:  # fmt: skip
     """The assignment reply; with ``bits`` the choices are only the DAG-feasible options; with
-    ``scaffold`` the dag_check is the world's checklist (hf: names fixed, counts chosen)."""
+    ``scaffold`` ``named`` the dag_check is the world's checklist (hf: names fixed, counts
+    chosen), with ``plan`` the allocation trace follows and the options are the trace's."""
+    from dagcraft.services.commander.hf import Checklist
+
+    if scaffold not in SCAFFOLDS:
+        raise ValueError(f"scaffold must be one of {', '.join(SCAFFOLDS)}, got {scaffold!r}")
     fields = []
     for key in prompts.reply_keys(spec, reflection=reflection):
         if key.startswith("agent_"):
             names = tuple(
                 o.name for o in spec.options if bits is None or spec.option_feasible(o.index, bits)
             )
-            fields.append((key, CHOICE, names))
-        elif scaffold and key == prompts.DAG_CHECK:
-            fields.append((key, CHECKLIST, checklist_items(spec)))
+            fields.append((key, PLANNED if scaffold == "plan" else CHOICE, names))
+        elif scaffold != "off" and key == prompts.DAG_CHECK:
+            check = Checklist(checklist_items(spec), spec.n_agents, spec.idle_option,
+                              plan=scaffold == "plan")  # fmt: skip
+            fields.append((key, CHECKLIST, (check,)))
         else:
             fields.append((key, TEXT, ()))
     return ReplyFormat(tuple(fields))
@@ -155,7 +169,7 @@ class LLMSettings:
     fallback: str = "previous"  # "previous" | "oracle"
     repair: bool = True
     constrain: str = "names"  # "names" | "feasible" (hf/ollama/openai schema choices)
-    scaffold: bool = False  # hf: the reasoning fields as the fine-tuning data's checklists
+    scaffold: str = "off"  # hf: "named" | "plan": the reasoning as the data's checklists
     weights_dag: bool = True  # a weight query's chat starts with the DAG's system turn
     timeout_s: float = 30.0
     cache_size: int = 4096
@@ -295,6 +309,10 @@ class LLMBackend(Backend):
             raise ValueError(f"fallback must be 'previous' or 'oracle', got {self.s.fallback!r}")
         if self.s.constrain not in ("names", "feasible"):
             raise ValueError(f"constrain must be 'names' or 'feasible', got {self.s.constrain!r}")
+        if self.s.scaffold not in SCAFFOLDS:
+            raise ValueError(
+                f"scaffold must be one of {', '.join(SCAFFOLDS)}, got {self.s.scaffold!r}"
+            )
         self.name = client.name
         self.model = client.model
         self.display_names.update(display_names or {})
@@ -496,7 +514,7 @@ class LLMBackend(Backend):
                 rec.error = "backend error: the circuit breaker is open"
                 self._record(rec)
                 raise BackendError("the backend's circuit breaker is open")
-            fmt = weights_format(prompt, scaffold=self.s.scaffold)
+            fmt = weights_format(prompt, scaffold=self.s.scaffold != "off")
             self.counters["queries"] += 1
             self.counters["weight_queries"] += 1
             t0 = time.perf_counter()
