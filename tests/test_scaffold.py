@@ -51,22 +51,18 @@ def _report(spec) -> str:
 
 
 def drive(steps, answer) -> str:
-    """Run scaffold steps, ``answer(text so far, choices)`` picking each choice."""
+    """Run scaffold steps (``hf.drive_steps``), ``answer(text so far, choices)`` picking each
+    choice."""
     text = ""
-    try:
-        step = next(steps)
-        while True:
-            kind, value = step
-            if kind == "lit":
-                text += value
-                step = next(steps)
-            else:
-                chosen = answer(text, value)
-                text += chosen
-                step = steps.send(chosen)
-    except StopIteration:
-        pass
-    return text
+
+    def choose(lit: str, choices) -> str:
+        nonlocal text
+        text += lit
+        chosen = answer(text, choices)
+        text += chosen
+        return chosen
+
+    return hf.drive_steps(steps, choose)[0]
 
 
 def follow(target: str):

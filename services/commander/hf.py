@@ -179,8 +179,8 @@ class TokenTrie:
 class Segment:
     """One piece of a constrained reply: a literal, free text, a choice among strings, a
     number, or a scaffold (``checklist`` / ``statuses``: a reasoning field written as the
-    fine-tuning data's checklist, see :func:`checklist_steps`), or ``copy`` (the number a
-    ``statuses`` scaffold wrote for the key ``value``)."""
+    fine-tuning data's checklist, see :func:`checklist_steps`), or ``copy`` (what a scaffold
+    wrote for the key ``value``: a ``statuses`` logit, a ``plan`` option)."""
 
     kind: str  # "literal" | "text" | "choice" | "number" | "checklist" | "statuses" | "copy"
     value: str = ""
@@ -285,6 +285,26 @@ def plan_steps(check: Checklist, ready: Sequence[str], copies: dict[str, str]):
         copies[f"agent_{a}_option"] = assign.get(a, check.idle)
 
 
+def drive_steps(steps, choose) -> tuple[str, str]:
+    """Run scaffold ``steps``: ``choose(literal text since the last choice, choices)`` picks
+    each choice. Returns (the whole text, the literal text after the last choice)."""
+    text, lit = "", ""
+    try:
+        step = next(steps)
+        while True:
+            kind, value = step
+            if kind == "lit":
+                lit += value
+                step = next(steps)
+                continue
+            chosen = choose(lit, tuple(value))
+            text, lit = text + lit + chosen, ""
+            step = steps.send(chosen)
+    except StopIteration:
+        pass
+    return text + lit, lit
+
+
 def statuses_steps(keys: Sequence[str], numbers: dict[str, str]):
     """The Mixing Board's weights reasoning (``key status logit; ...``) as scaffold steps;
     each key's chosen logit is put in ``numbers`` for the ``copy`` segment of its field."""
@@ -362,8 +382,7 @@ class ConstrainedDecoder:
                     self._carry = ""
                 self._tail += rest  # literals run together, encoded before the next choice
             elif seg.kind == "copy":  # a scaffold's number or option: literal text
-                piece = self._numbers.get(seg.value, seg.choices[0] if seg.choices else "0")
-                piece += seg.value_end
+                piece = self._numbers[seg.value] + seg.value_end
                 self._tail += piece
             elif seg.kind in ("checklist", "statuses"):
                 self._flush()
@@ -409,31 +428,25 @@ class ConstrainedDecoder:
             self._tail = ""
 
     def _scaffold(self, steps) -> str:
-        """Drive scaffold ``steps``: literals run together until the next choice; the last
-        literal is held back for what follows the field (see :meth:`_flush`)."""
-        text, lit = "", ""
-        try:
-            step = next(steps)
-            while True:
-                kind, value = step
-                if kind == "lit":
-                    lit += value
-                    step = next(steps)
-                    continue
-                if lit:
-                    self._pending += self.tok.encode(lit, add_special_tokens=False)
-                    text, lit = text + lit, ""
-                chosen = self._choose(tuple(value))
-                text += chosen
-                if chosen[-1:] in (".", ";") and self._texts[self._pending[-1]] == chosen[-1]:
-                    # a choice's last stop joins what follows (``.",`` is one token)
-                    self._pending.pop()
-                    text, lit = text[:-1], chosen[-1]
-                step = steps.send(chosen)
-        except StopIteration:
-            pass
-        self._tail = lit
-        return text + lit
+        """Decode scaffold ``steps`` (:func:`drive_steps`): literals run together until the
+        next choice; the literal after the last one is held back for what follows the field
+        (see :meth:`_flush`)."""
+        held = ""  # a choice's last stop, tokenized with the literal after it (``.",``)
+
+        def choose(lit: str, choices: tuple[str, ...]) -> str:
+            nonlocal held
+            lit, held = held + lit, ""
+            if lit:
+                self._pending += self.tok.encode(lit, add_special_tokens=False)
+            chosen = self._choose(choices)
+            if chosen[-1:] in (".", ";") and self._texts[self._pending[-1]] == chosen[-1]:
+                self._pending.pop()
+                held = chosen[-1]
+            return chosen
+
+        text, tail = drive_steps(steps, choose)
+        self._tail = held + tail
+        return text
 
     @property
     def _quote(self) -> list[int]:

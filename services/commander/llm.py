@@ -94,7 +94,7 @@ def constrained_segments(fmt: ReplyFormat, text_tokens: int) -> list:
             segs += [Segment("literal", f'{sep}"{key}": '), Segment("copy", value=key)]
         elif kind == PLANNED:  # the option the plan trace gave this agent
             segs += [Segment("literal", f'{sep}"{key}": "'),
-                     Segment("copy", value=key, choices=choices[-1:], value_end='"')]  # fmt: skip
+                     Segment("copy", value=key, value_end='"')]  # fmt: skip
         elif kind == TEXT:
             segs += [Segment("literal", f'{sep}"{key}": "'),
                      Segment("text", max_tokens=text_tokens), Segment("literal", '"')]  # fmt: skip
