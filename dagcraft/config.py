@@ -297,6 +297,13 @@ class CommanderConfig:
     (5.4) lists no DAG: false reproduces that prompt (and is what adapters trained before
     2026-12-22 saw). On a world the model never saw, the report alone does not say which
     targets are traps or which come next (docs/decisions.md)."""
+    weights_check: bool = False
+    """A weights reply starts with a ``dag_check`` field: the facts its statuses are read from,
+    one at a time (which subtasks lead to the goal, from the goal's side; per target, which of
+    those are mastered and whether what they need is; ``scaffolds.weights_check_steps``). The
+    hf scaffold writes it with the world's names and the model's flags. For an adapter trained
+    on such replies (its ``dataset_weights_check``); the report's answer format is unchanged
+    (the parser ignores the extra key). Off: the thesis's reply (reasoning, then the logits)."""
     cache_size: int = 4096
     """LRU cache entries (canonical prompt -> validated reply); 0 disables the cache."""
     cache_path: str | None = None

@@ -60,6 +60,9 @@ class FinetuneConfig:
     dataset_weights_dag: bool = True
     """Across worlds: weights examples start with the DAG's system turn (the commander's
     ``weights_dag``, which must match at run time); false: the report alone."""
+    dataset_weights_check: bool = False
+    """Across worlds: weights replies start with the facts checklist (the commander's
+    ``weights_check``, which must match at run time)."""
     output_dir: str | None = None
     """Where the adapter, logs and TensorBoard events go; null: runs/finetune/<name>."""
 
@@ -162,6 +165,7 @@ class FinetuneConfig:
             thesis=self.dataset_thesis, states_per_world=self.dataset_states_per_world,
             kinds=list(self.dataset_kinds), seed=self.dataset_seed,
             dag_check=self.dataset_dag_check, weights_dag=self.dataset_weights_dag,
+            weights_check=self.dataset_weights_check,
         )  # fmt: skip
 
     @property

@@ -174,11 +174,14 @@ class _Scorer:
                               text_tokens=self.text_tokens, scaffold=scaffold)  # fmt: skip
         return self.decoder.render(messages[:-1], segs)
 
-    def constrained_weights(self, messages: list[dict], scaffold: bool = False) -> str:
-        """A weights reply as the hf backend decodes it (``llm.weights_format``)."""
+    def constrained_weights(self, messages: list[dict], scaffold: bool = False,
+                            check: bool = False) -> str:  # fmt: skip
+        """A weights reply as the hf backend decodes it (``llm.weights_format``; ``check``:
+        the facts checklist first, ``commander.weights_check``)."""
         from dagcraft.services.commander.llm import constrained_segments, weights_format
 
-        fmt = weights_format(messages[-2]["content"], scaffold=scaffold)
+        fmt = weights_format(messages[-2]["content"], scaffold=scaffold,
+                             spec=self.spec if check else None)  # fmt: skip
         return self.decoder.render(messages[:-1], constrained_segments(fmt, self.text_tokens))
 
 
@@ -381,7 +384,8 @@ def score_model(model, tok, spec: WorldSpec | None, records: Sequence[dict], tra
                                            if "world" in meta else GREEDY_TOKENS_ONE_WORLD)  # fmt: skip
                 text = scorer.greedy(msgs, limit)
             elif weights:  # constrained and feasible alike: numbers have no DAG choice
-                text = scorer.constrained_weights(msgs, scaffold=mode == "scaffold")
+                text = scorer.constrained_weights(msgs, scaffold=mode == "scaffold",
+                                                  check=bool(meta.get("check")))  # fmt: skip
             else:  # constrained/scaffold (any option name) or feasible (the DAG's options)
                 bits = meta["bits"] if mode == "feasible" else None
                 style = scaffold_style if mode == "scaffold" else "off"
@@ -505,7 +509,7 @@ def sample_per_world(records: Sequence[dict], n: int, seed: int = 0) -> list[dic
 
 
 def world_records(directory: str | Path, *, seed: int = 0, states_per_world: int = 32,
-                  weights_dag: bool = True,
+                  weights_dag: bool = True, weights_check: bool = False,
                   dag_check: str = "named") -> tuple[list[dict], dict[str, WorldSpec]]:  # fmt: skip
     """The examples of every world file in ``directory`` (both kinds, drawn as the dataset
     draws a world's; ``weights_dag``: as ``WorldsConfig.weights_dag``), and the specs by
@@ -514,7 +518,7 @@ def world_records(directory: str | Path, *, seed: int = 0, states_per_world: int
     from dagcraft.finetune.multiworld import world_examples as examples_of
 
     cfg = WorldsConfig(seed=seed, states_per_world=states_per_world, weights_dag=weights_dag,
-                       dag_check=dag_check)  # fmt: skip
+                       weights_check=weights_check, dag_check=dag_check)  # fmt: skip
     records: list[dict] = []
     specs: dict[str, WorldSpec] = {}
     files = sorted(Path(directory).glob("*.yaml"))
@@ -565,8 +569,10 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
         weights_dag = bool(cfg.get("dataset_weights_dag", not meta))
     spec: WorldSpec | None = None
     if worlds is not None:
-        records, specs = world_records(worlds, seed=seed, weights_dag=weights_dag,
-                                       dag_check=style)  # fmt: skip
+        records, specs = world_records(
+            worlds, seed=seed, weights_dag=weights_dag, dag_check=style,
+            weights_check=bool(cfg.get("dataset_weights_check", False)),
+        )  # fmt: skip
         data_dir = None
     else:
         data_dir = Path(data) if data else train_data

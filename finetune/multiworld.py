@@ -113,6 +113,9 @@ class WorldsConfig:
     weights_dag: bool = True
     """A weights example's chat starts with the DAG's system turn (``commander.weights_dag``:
     the prompt the commander sends with that setting); false: the report alone."""
+    weights_check: bool = False
+    """A weights reply starts with the facts checklist (``commander.weights_check``,
+    ``mixing.policy.weights_check_text``)."""
 
     def validate(self) -> None:
         checks = [
@@ -469,9 +472,11 @@ def applied_weights(spec: WorldSpec, logits: Sequence[float], allowed: Sequence[
 
 
 def draw_weights(spec: WorldSpec, bits: int, phase: int, rng: random.Random,
-                 mix: MixingConfig | None = None, *, dag: bool = True) -> dict:  # fmt: skip
+                 mix: MixingConfig | None = None, *, dag: bool = True,
+                 check: bool = False) -> dict:  # fmt: skip
     """One weights conversation (the situation report, after the DAG's system turn when
-    ``dag``, and the policy's reply) with its meta."""
+    ``dag``, and the policy's reply, with the facts checklist first when ``check``) with its
+    meta."""
     mix = mix or MixingConfig()
     k = mix.budget_for(spec)
     completion = completion_profile(spec, bits, rng)
@@ -487,7 +492,7 @@ def draw_weights(spec: WorldSpec, bits: int, phase: int, rng: random.Random,
         memory_size=mix.memory_size, logit_clip=mix.logit_clip,
     )  # fmt: skip
     view = view_from_completion(spec, completion, mix.guardrail_threshold)
-    reply = weights_reply(spec, view)
+    reply = weights_reply(spec, view, check=check)
     logits, _ = frontier_logits(spec, view)
     mastered_bits = spec.bits(
         spec.subtask_by_name[s].produces for s in mastered_subtasks(spec, bits)
@@ -502,6 +507,7 @@ def draw_weights(spec: WorldSpec, bits: int, phase: int, rng: random.Random,
             "weights": [round(float(x), 6) for x in applied_weights(spec, logits, allowed, mix)],
             "trigger": trigger.stage if trigger is not None else "periodic",
             "memory": len(memory), "reflection_prompt": False, "prior": False, "soa": False,
+            "check": check,
         },
     }  # fmt: skip
 
@@ -527,7 +533,8 @@ def world_examples(world: World, cfg: WorldsConfig) -> list[dict]:
             out.append(rec)
     if "weights" in cfg.kinds:
         for bits, phase in states:
-            rec = draw_weights(spec, bits, phase, rng, dag=cfg.weights_dag)
+            rec = draw_weights(spec, bits, phase, rng, dag=cfg.weights_dag,
+                               check=cfg.weights_check)  # fmt: skip
             rec["meta"] = {**common, **rec["meta"]}
             out.append(rec)
     return out

@@ -16,11 +16,12 @@ from dagcraft.config import CommanderConfig, TrainConfig
 from dagcraft.finetune.dataset import dag_check_text
 from dagcraft.finetune.multiworld import World, WorldsConfig, world_examples
 from dagcraft.finetune.tiny import build_tiny_model
-from dagcraft.services.commander import hf
+from dagcraft.services.commander import hf, scaffolds
 from dagcraft.services.commander.llm import (
     CHECKLIST,
     PLANNED,
     STATUSES,
+    WCHECK,
     HFClient,
     LLMBackend,
     LLMSettings,
@@ -32,6 +33,7 @@ from dagcraft.services.commander.llm import (
 )
 from dagcraft.services.commander.mixing import parse_weights_reply, situation_report
 from dagcraft.services.commander.mixing.policy import frontier_logits, view_from_completion
+from dagcraft.services.commander.mixing.report import weight_key
 from dagcraft.world import load_world, parse_world_text
 from dagcraft.worldgen import GenParams, generate_text
 
@@ -51,7 +53,7 @@ def _report(spec) -> str:
 
 
 def drive(steps, answer) -> str:
-    """Run scaffold steps (``hf.drive_steps``), ``answer(text so far, choices)`` picking each
+    """Run scaffold steps (``scaffolds.drive_steps``), ``answer(text so far, choices)`` picking each
     choice."""
     text = ""
 
@@ -62,7 +64,7 @@ def drive(steps, answer) -> str:
         text += chosen
         return chosen
 
-    return hf.drive_steps(steps, choose)[0]
+    return scaffolds.drive_steps(steps, choose)[0]
 
 
 def follow(target: str):
@@ -75,8 +77,8 @@ def follow(target: str):
     return answer
 
 
-def _check(spec, plan: bool = False) -> hf.Checklist:
-    return hf.Checklist(checklist_items(spec), spec.n_agents, spec.idle_option, plan=plan)
+def _check(spec, plan: bool = False) -> scaffolds.Checklist:
+    return scaffolds.Checklist(checklist_items(spec), spec.n_agents, spec.idle_option, plan=plan)
 
 
 @pytest.mark.parametrize("spec", [THESIS, _generated()], ids=["thesis", "generated"])
@@ -85,7 +87,7 @@ def test_the_checklist_scaffold_writes_the_datasets_checklist_for_every_state(sp
     assert states
     for bits in states:
         target = dag_check_text(spec, bits, "named")
-        assert drive(hf.checklist_steps(_check(spec)), follow(target)) == target
+        assert drive(scaffolds.checklist_steps(_check(spec)), follow(target)) == target
 
 
 @pytest.mark.parametrize("spec", [THESIS, _generated(), _generated(traps=2)],
@@ -98,7 +100,10 @@ def test_the_plan_scaffold_writes_the_trace_and_the_oracles_options(spec):
     for bits in spec.reachable_inventories():
         target = dag_check_text(spec, bits, "plan")
         copies: dict[str, str] = {}
-        assert drive(hf.checklist_steps(_check(spec, plan=True), copies), follow(target)) == target
+        assert (
+            drive(scaffolds.checklist_steps(_check(spec, plan=True), copies), follow(target))
+            == target
+        )
         plan = oracle_plan(spec, bits)
         assert copies == {f"agent_{a}_option": spec.options[o].name for a, o in enumerate(plan)}
 
@@ -113,7 +118,7 @@ def test_the_plan_scaffold_copies_the_models_own_plan_right_or_wrong():
     def answer(_, choices):
         return next((pick[c] for c in choices if c in pick), choices[-1])
 
-    text = drive(hf.checklist_steps(_check(spec, plan=True), copies), answer)
+    text = drive(scaffolds.checklist_steps(_check(spec, plan=True), copies), answer)
     first = spec.subtask_by_name[spec.topo_order[0]].option
     assert f"Plan: {first} by" in text  # everything was called ready, the walk starts there
     assert set(copies) == {f"agent_{a}_option" for a in range(spec.n_agents)}
@@ -124,9 +129,11 @@ def test_the_checklist_scaffold_lists_as_feasible_what_the_model_marked_ready():
     """The "Feasible" list is the model's own verdicts, right or wrong."""
     items = checklist_items(THESIS)
     check = _check(THESIS)
-    text = drive(hf.checklist_steps(check), lambda _, choices: choices[-1])  # all 1: all done
+    text = drive(
+        scaffolds.checklist_steps(check), lambda _, choices: choices[-1]
+    )  # all 1: all done
     assert text.endswith("Feasible: none (all done).") and "needs" not in text
-    text = drive(hf.checklist_steps(check), lambda _, c: " ready" if " ready" in c else " 0")
+    text = drive(scaffolds.checklist_steps(check), lambda _, c: " ready" if " ready" in c else " 0")
     readies = re.findall(r" ready (\w+)", text)
     assert len(readies) == len(items)  # it called everything ready, so everything is listed
     assert text.endswith(f"Feasible: {', '.join(readies)}.")
@@ -141,7 +148,7 @@ def test_the_statuses_scaffold_writes_the_frontier_reasoning_and_its_numbers():
         logits, reasoning = frontier_logits(spec, view_from_completion(spec, completion))
         keys = [line.split()[0] for line in reasoning.rstrip(".").split("; ")]
         numbers: dict[str, str] = {}
-        assert drive(hf.statuses_steps(keys, numbers), follow(reasoning)) == reasoning
+        assert drive(scaffolds.statuses_steps(keys, numbers), follow(reasoning)) == reasoning
         assert [float(numbers[k]) for k in keys] == list(logits)
 
 
@@ -222,6 +229,8 @@ def test_scaffold_decoding_feeds_exactly_the_training_texts_tokens():
     records = [(r, "named") for r in world_examples(world, WorldsConfig(states_per_world=6))]
     records += [(r, "plan") for r in world_examples(world, WorldsConfig(states_per_world=6, dag_check="plan"))
                 if r["meta"]["kind"] == "options"]  # fmt: skip
+    records += [(r, "check") for r in world_examples(world, WorldsConfig(states_per_world=6, weights_check=True))
+                if r["meta"]["kind"] == "weights"]  # fmt: skip
     assert {r["meta"]["kind"] for r, _ in records} == {"options", "weights"}
 
     class Cache:
@@ -246,7 +255,8 @@ def test_scaffold_decoding_feeds_exactly_the_training_texts_tokens():
         if meta["kind"] == "options":
             fmt = assignment_format(spec, reflection=meta["reflection_prompt"], scaffold=style)
         else:
-            fmt = weights_format(msgs[-2]["content"], scaffold=True)
+            fmt = weights_format(msgs[-2]["content"], scaffold=True,
+                                 spec=spec if style == "check" else None)  # fmt: skip
         lm = TeacherLM(full)
         dec = hf.ConstrainedDecoder(lm, tok)
         text = dec.render(msgs[:-1], constrained_segments(fmt, 160))
@@ -307,3 +317,113 @@ def test_the_weights_dataset_renders_the_prompt_the_commander_sends():
             client = _Recorder()
             LLMBackend(spec, client, LLMSettings(weights_dag=dag)).ask_weights(chat[-1]["content"])
             assert client.chats == [chat]
+
+
+# ---- the weights checklist (commander.weights_check) ---------------------------------------------
+
+
+def _views(spec, n: int = 25):
+    """Situation views at random completion profiles (some mastered, some locked)."""
+    rng = random.Random(spec.name)
+    names = [s.name for s in spec.subtasks]
+    for _ in range(n):
+        yield view_from_completion(spec, {m: rng.choice((0.0, 0.3, 0.97, 1.0)) for m in names})
+
+
+def _read_statuses(check_text: str, spec, locked) -> list[str]:
+    """The frontier policy's statuses read off a checklist's text alone (and the report's
+    locked tags): the facts it writes are all the statuses need."""
+    part1, part2 = (
+        check_text.split(". w_", 1) if check_text.startswith("Toward") else ("", check_text)
+    )
+    useful = set(spec.goal_subtasks) | set(re.findall(r"(\w+) for [^;]*?-> 1", part1))
+    out = []
+    for t, body in zip(spec.targets, ("w_" + part2).rstrip(".").split("; w_"), strict=True):
+        facts = body.split(": ", 1)[1]
+        if facts == "none":
+            assert not useful & set(t.subtasks)
+            out.append("trap")
+            continue
+        listed = [f.split() for f in facts.split(", ")]  # name flag [needs name flag ...]
+        assert [f[0] for f in listed] == [s for s in t.subtasks if s in useful]
+        todo = [f for f in listed if f[1] == "0"]
+        if t.index in locked:
+            out.append("locked")
+        elif not todo:
+            out.append("mastered")
+        elif any("0" not in f[4::2] for f in todo):  # every need of it mastered
+            out.append("ready")
+        else:
+            out.append("opening")
+    return out
+
+
+@pytest.mark.parametrize("spec", [THESIS, _generated(), _generated(traps=2)],
+                         ids=["thesis", "generated", "traps"])  # fmt: skip
+def test_the_weights_checklist_holds_the_facts_the_statuses_are_read_from(spec):
+    """The label (the scaffold answered with the truth) marks exactly the goal-relevant
+    subtasks, and the frontier policy's statuses follow from its text and the locked tags
+    alone; led by the label's choices, the scaffold (no truth) writes the same text."""
+    from dagcraft.services.commander.mixing.policy import statuses, weights_check_text
+
+    keys = [weight_key(t.display) for t in spec.targets]
+    for view in _views(spec):
+        label = weights_check_text(spec, view)
+        marked = set(re.findall(r"(\w+) for [^;.]*?-> 1", label)) | set(spec.goal_subtasks)
+        assert marked == spec.goal_relevant
+        assert _read_statuses(label, spec, view.locked) == statuses(spec, view)
+        check = scaffolds.weights_check(spec, keys)
+        assert drive(scaffolds.weights_check_steps(check), follow(label)) == label
+
+
+def test_the_weights_checklist_lists_what_the_models_own_goal_pass_kept():
+    """A model that says nothing leads to the goal gets every target's subtasks left out
+    but the goal's: the second part follows its own first part, right or wrong."""
+    spec = _generated(traps=2)
+    check = scaffolds.weights_check(spec, [weight_key(t.display) for t in spec.targets])
+    text = drive(scaffolds.weights_check_steps(check), lambda _, choices: choices[0])
+    goal_targets = {t.index for t in spec.targets for s in t.subtasks if s in spec.goal_subtasks}
+    nones = [
+        i
+        for i, body in enumerate(text.split(". ", 1)[1].split("; "))
+        if body.endswith("none") or body.endswith("none.")
+    ]
+    assert set(nones) == set(range(len(spec.targets))) - goal_targets
+
+
+def test_the_weights_format_carries_the_checklist_only_when_asked():
+    spec = _generated(traps=2)
+    report = _report(spec)
+    assert all(k != "dag_check" for k, _, _ in weights_format(report, scaffold=True).fields)
+    fmt = weights_format(report, scaffold=True, spec=spec)
+    assert fmt.fields[0][:2] == ("dag_check", WCHECK) and fmt.fields[1][1] == STATUSES
+    assert weights_format(report, spec=spec).fields[0] == ("dag_check", "text", ())
+    with pytest.raises(ValueError, match="targets"):
+        weights_format(_report(THESIS), spec=spec)  # another world's report
+    cfg = TrainConfig()
+    assert settings_from_config(cfg).weights_check is False
+    cfg.commander.weights_check = True
+    assert settings_from_config(cfg).weights_check is True
+
+
+def test_a_report_of_another_world_is_a_backend_error_with_the_checklist():
+    from dagcraft.services.commander.llm import BackendError
+
+    spec = _generated(traps=2)
+    backend = LLMBackend(spec, _Recorder(), LLMSettings(weights_check=True))
+    with pytest.raises(BackendError, match="bad report"):
+        backend.ask_weights(_report(THESIS))
+    assert "bad report" in backend.drain_records()[-1].error
+
+
+def test_the_weights_dataset_with_the_checklist_parses_and_says_so():
+    spec = _generated(traps=2)
+    world = World(spec, "train", 7, "train", "generated")
+    recs = [r for r in world_examples(world, WorldsConfig(states_per_world=4, weights_check=True))
+            if r["meta"]["kind"] == "weights"]  # fmt: skip
+    assert recs and all(r["meta"]["check"] for r in recs)
+    for r in recs:
+        reply = r["messages"][-1]["content"]
+        assert list(json.loads(reply))[:2] == ["dag_check", "reasoning"]
+        parsed = parse_weights_reply(reply, spec)
+        assert parsed.missing == [] and list(parsed.logits) == r["meta"]["label"]

@@ -9,8 +9,9 @@
 # The recipe is smollm2-cpu's (cached trainer, LoRA r 16 on the 7 projections of the top 8 of
 # 30 layers, one epoch, lr 1e-3 cosine, bf16 autocast), with longer examples (mean ~975
 # tokens, up to ~1,360, in the kept adapter's data; ~1,180 and ~1,810 since 2026-12-22, with
-# the weights examples' DAG turn and the options' plan trace: max_length 1856). The wall
-# times below are the kept adapter's; this data is ~1.2x its tokens.
+# the weights examples' DAG turn and the options' plan trace; ~1,290 and ~2,080 since
+# 2026-12-24, with the weights replies' facts checklist: max_length 2112). The wall times
+# below are the kept adapter's; this data is ~1.33x its tokens.
 # Wall time, measured 2026-12-20 on the quiet 2-core machine (2 threads): the cache pass takes
 # ~0.84 s per example (2,048 in 1,727 s) and a step (4 examples) ~4.7 s, so all 2,872 examples
 # would take ~2 h (a first run on all of them was cut off at step ~390 of 718 by a restart:
@@ -32,6 +33,8 @@ dataset_weights_dag: true    # weights examples start with the DAG's system turn
 dataset_seed: 0
 dataset_dag_check: plan       # the named checklist, then the oracle's allocation step by step (the
                              # kept adapter was trained on `named`: its finetune.json)
+dataset_weights_check: true  # weights replies start with the facts checklist (commander.weights_check:
+                             # goal path, mastery); smollm2-general-plan predates it
 load_in_4bit: false
 lora_r: 16
 lora_alpha: 32
@@ -48,9 +51,9 @@ lr_scheduler_type: cosine
 warmup_ratio: 0.05
 optim: adamw_torch
 bf16: true
-max_length: 1856             # with the DAG turn weights examples run to ~1,810 tokens (mean ~1,360;
-                             # options ~1,000, max ~1,460 with the plan): ~1.2x the tokens of the
-                             # kept adapter's data, so ~1.2x its wall time
+max_length: 2112             # weights examples run to ~2,080 tokens with the DAG turn and the facts
+                             # checklist (mean ~1,590; options mean ~1,000, max ~1,460 with the
+                             # plan): ~1.33x the tokens of the kept adapter's data
 gradient_checkpointing: false
 logging_steps: 10
 save_steps: 100

@@ -39,6 +39,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from dagcraft.services.commander.scaffolds import (
+    checklist_steps,
+    drive_steps,
+    statuses_steps,
+    weights_check_steps,
+)
+
 log = logging.getLogger("dagcraft.commander.hf")
 
 SMOLLM2 = "smollm2"
@@ -178,141 +185,16 @@ class TokenTrie:
 @dataclass
 class Segment:
     """One piece of a constrained reply: a literal, free text, a choice among strings, a
-    number, or a scaffold (``checklist`` / ``statuses``: a reasoning field written as the
-    fine-tuning data's checklist, see :func:`checklist_steps`), or ``copy`` (what a scaffold
+    number, or a scaffold (``checklist`` / ``wcheck`` / ``statuses``: a reasoning field written
+    as the fine-tuning data's checklist, see ``scaffolds.py``), or ``copy`` (what a scaffold
     wrote for the key ``value``: a ``statuses`` logit, a ``plan`` option)."""
 
-    kind: str  # "literal" | "text" | "choice" | "number" | "checklist" | "statuses" | "copy"
+    kind: str  # literal | text | choice | number | checklist | wcheck | statuses | copy
     value: str = ""
     choices: tuple[str, ...] = ()
     max_tokens: int = 24
     items: tuple = ()
     value_end: str = ""  # ``copy``: text after the copied value (an option's closing quote)
-
-
-# ---- scaffolds: the reasoning's structure from the world, its content from the model ------------
-#
-# A scaffold writes a reasoning field in the exact form of the fine-tuning data's replies
-# (``finetune.dataset.dag_check_text``, ``mixing.policy.frontier_logits``), one step at a time:
-# the names (items, needs, options, weight keys) are literals taken from the world / the report,
-# in their order; every count, status and logit is the model's choice among the values that
-# form allows. A step is ("lit", text) or ("choice", strings); the driver sends the chosen
-# string back. The decisions that follow (the options, the logits) are then the model's own,
-# read off its own checklist: see docs/finetune.md, "Scaffolded decoding".
-
-CHECK_COUNTS = (" 0", " 1")
-CHECK_VERDICTS = (" blocked", " ready")
-WEIGHT_STATUSES = (" trap", " locked", " mastered", " ready", " opening")
-WEIGHT_LOGITS = (" -3", " 0", " 1", " 3")
-
-
-@dataclass(frozen=True)
-class Checklist:
-    """What an assignment scaffold writes: ``items`` = (item, needs, option, agents, how many
-    together) per subtask in topological order; with ``plan`` the allocation trace follows
-    (``finetune.dataset.plan_text``) and the options fields are the plan's."""
-
-    items: tuple
-    n_agents: int
-    idle: str
-    plan: bool = False
-
-
-def checklist_steps(check: Checklist, copies: dict[str, str] | None = None):
-    """The HRL checklist (``dag_check``, style ``named``, or ``plan``) as scaffold steps. The
-    "Feasible" list is the options the model marked ready; with ``plan`` the trace walks them
-    (:func:`plan_steps`) and ``copies`` gets each agent's option."""
-    ready: list[str] = []
-    for i, (item, needs, option, *_) in enumerate(check.items):
-        yield ("lit", ("; " if i else "") + item)
-        if (yield ("choice", CHECK_COUNTS)) == " 1":
-            yield ("lit", " done")
-            continue
-        if needs:
-            yield ("lit", " needs")
-            for n in needs:
-                yield ("lit", f" {n}")
-                yield ("choice", CHECK_COUNTS)
-        if (yield ("choice", CHECK_VERDICTS)) == " ready":
-            ready.append(option)
-            yield ("lit", f" {option}")
-    yield ("lit", f". Feasible: {', '.join(ready) or 'none (all done)'}.")
-    if check.plan:
-        yield from plan_steps(check, ready, {} if copies is None else copies)
-
-
-def plan_steps(check: Checklist, ready: Sequence[str], copies: dict[str, str]):
-    """The allocation trace over the options the model marked ready: for each, the model
-    chooses ``not needed`` or ``by``; the responsible agents, the ``xN`` and the agents still
-    free are literals (the world's, and the bookkeeping of the model's own takes), then it
-    chooses ``wait`` or the first free responsible agents; each agent left over joins a
-    subtask taken that it is responsible for, or idles (its choice). The agents' options go
-    to ``copies`` (``agent_<i>_option``)."""
-    who = {opt: (agents, req) for _, _, opt, agents, req in check.items}
-    free = list(range(check.n_agents))
-    taken: list[str] = []
-    assign: dict[int, str] = {}
-    yield ("lit", " Plan:")
-    for i, opt in enumerate(ready):
-        sep = " " if i == 0 else "; "
-        if not free:
-            yield ("lit", f"{sep}all busy")
-            break
-        yield ("lit", f"{sep}{opt}")
-        if (yield ("choice", (" not needed", " by"))) == " not needed":
-            continue
-        agents, req = who[opt]
-        eligible = [a for a in agents if a in free]
-        got = eligible[:req] if len(eligible) >= req else []
-        times = f" x{req}" if req > 1 else ""
-        yield ("lit", f" {' '.join(map(str, agents))}{times} free {' '.join(map(str, free))} ->")
-        if got and (yield ("choice", (" wait", " " + " ".join(map(str, got))))) != " wait":
-            taken.append(opt)
-            assign.update(dict.fromkeys(got, opt))
-            free = [a for a in free if a not in got]
-        elif not got:
-            yield ("lit", " wait")
-    if not ready:
-        yield ("lit", " nothing to do")
-    yield ("lit", ".")
-    for i, a in enumerate(free):
-        yield ("lit", f" Rest: {a}" if i == 0 else f" {a}")  # the choice before ended with ";"
-        end = "." if i == len(free) - 1 else ";"
-        joins = [f" joins {o}{end}" for o in taken if a in who[o][0]]
-        chosen = yield ("choice", (*joins, f" idle{end}"))
-        assign[a] = chosen.split()[-1][:-1] if chosen.startswith(" joins") else check.idle
-    for a in range(check.n_agents):
-        copies[f"agent_{a}_option"] = assign.get(a, check.idle)
-
-
-def drive_steps(steps, choose) -> tuple[str, str]:
-    """Run scaffold ``steps``: ``choose(literal text since the last choice, choices)`` picks
-    each choice. Returns (the whole text, the literal text after the last choice)."""
-    text, lit = "", ""
-    try:
-        step = next(steps)
-        while True:
-            kind, value = step
-            if kind == "lit":
-                lit += value
-                step = next(steps)
-                continue
-            chosen = choose(lit, tuple(value))
-            text, lit = text + lit + chosen, ""
-            step = steps.send(chosen)
-    except StopIteration:
-        pass
-    return text + lit, lit
-
-
-def statuses_steps(keys: Sequence[str], numbers: dict[str, str]):
-    """The Mixing Board's weights reasoning (``key status logit; ...``) as scaffold steps;
-    each key's chosen logit is put in ``numbers`` for the ``copy`` segment of its field."""
-    for i, key in enumerate(keys):
-        yield ("lit", ("; " if i else "") + key)
-        yield ("choice", WEIGHT_STATUSES)
-        numbers[key] = (yield ("choice", WEIGHT_LOGITS)).strip()
-    yield ("lit", ".")
 
 
 class ConstrainedDecoder:
@@ -384,11 +266,13 @@ class ConstrainedDecoder:
             elif seg.kind == "copy":  # a scaffold's number or option: literal text
                 piece = self._numbers[seg.value] + seg.value_end
                 self._tail += piece
-            elif seg.kind in ("checklist", "statuses"):
+            elif seg.kind in ("checklist", "wcheck", "statuses"):
                 self._flush()
                 if seg.kind == "checklist":
                     (check,) = seg.items
                     steps = checklist_steps(check, self._numbers)
+                elif seg.kind == "wcheck":
+                    steps = weights_check_steps(seg.items[0])
                 else:
                     steps = statuses_steps(seg.items, self._numbers)
                 piece = self._scaffold(steps)

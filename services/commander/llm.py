@@ -42,15 +42,17 @@ from dagcraft.services.commander import prompts
 from dagcraft.services.commander.core import Backend
 from dagcraft.services.commander.oracle import oracle_plan
 from dagcraft.services.commander.replies import ParsedReply, ReplyError, parse_assignment
+from dagcraft.services.commander.scaffolds import Checklist, weights_check
 from dagcraft.text import clean_text, clean_tree
 from dagcraft.world import WorldSpec
 
 log = logging.getLogger("dagcraft.commander.llm")
 
 TEXT, CHOICE, NUMBER = "text", "choice", "number"
-CHECKLIST, STATUSES, PLANNED = "checklist", "statuses", "planned"
-"""Fields the hf decoder writes as a scaffold (``commander.scaffold``; ``hf.py``): reasoning
-(to a schema-driven server a plain string) and an option the plan trace chose (a choice)."""
+CHECKLIST, WCHECK, STATUSES, PLANNED = "checklist", "wcheck", "statuses", "planned"
+"""Fields the hf decoder writes as a scaffold (``commander.scaffold``; ``scaffolds.py``):
+reasoning (to a schema-driven server a plain string) and an option the plan trace chose (a
+choice)."""
 SCAFFOLDS = ("off", "named", "plan")
 
 
@@ -85,7 +87,7 @@ def constrained_segments(fmt: ReplyFormat, text_tokens: int) -> list:
     scaffolded: set[str] = set()  # keys whose numbers a statuses scaffold writes
     for i, (key, kind, choices) in enumerate(fmt.fields):
         sep = "{" if i == 0 else ", "
-        if kind in (CHECKLIST, STATUSES):
+        if kind in (CHECKLIST, WCHECK, STATUSES):
             segs += [Segment("literal", f'{sep}"{key}": "'), Segment(kind, items=choices),
                      Segment("literal", '"')]  # fmt: skip
             if kind == STATUSES:
@@ -122,8 +124,6 @@ def assignment_format(spec: WorldSpec, *, reflection: bool, bits: int | None = N
     """The assignment reply; with ``bits`` the choices are only the DAG-feasible options; with
     ``scaffold`` ``named`` the dag_check is the world's checklist (hf: names fixed, counts
     chosen), with ``plan`` the allocation trace follows and the options are the trace's."""
-    from dagcraft.services.commander.hf import Checklist
-
     if scaffold not in SCAFFOLDS:
         raise ValueError(f"scaffold must be one of {', '.join(SCAFFOLDS)}, got {scaffold!r}")
     fields = []
@@ -171,6 +171,7 @@ class LLMSettings:
     constrain: str = "names"  # "names" | "feasible" (hf/ollama/openai schema choices)
     scaffold: str = "off"  # hf: "named" | "plan": the reasoning as the data's checklists
     weights_dag: bool = True  # a weight query's chat starts with the DAG's system turn
+    weights_check: bool = False  # a weights reply starts with the facts checklist (dag_check)
     timeout_s: float = 30.0
     cache_size: int = 4096
     cache_path: str | None = None
@@ -514,7 +515,13 @@ class LLMBackend(Backend):
                 rec.error = "backend error: the circuit breaker is open"
                 self._record(rec)
                 raise BackendError("the backend's circuit breaker is open")
-            fmt = weights_format(prompt, scaffold=self.s.scaffold != "off")
+            try:
+                fmt = weights_format(prompt, scaffold=self.s.scaffold != "off",
+                                     spec=self.spec if self.s.weights_check else None)  # fmt: skip
+            except ValueError as exc:  # a report that does not list this world's targets
+                rec.error = f"bad report: {exc}"
+                self._record(rec)
+                raise BackendError(rec.error) from None
             self.counters["queries"] += 1
             self.counters["weight_queries"] += 1
             t0 = time.perf_counter()
@@ -746,14 +753,25 @@ def make_client(kind: str, s: CommanderConfig) -> ChatClient:
 _WEIGHT_KEY = re.compile(r'^\s*"(w_[^"]+)":\s*<float', re.M)
 
 
-def weights_format(prompt: str, *, scaffold: bool = False) -> ReplyFormat:
+def weights_format(prompt: str, *, scaffold: bool = False,
+                   spec: WorldSpec | None = None) -> ReplyFormat:  # fmt: skip
     """The weights reply of a situation report: a reasoning string, then one number per
     ``w_<display>`` key the report lists (read from the report itself, so aliases apply). With
     ``scaffold`` the reasoning is ``key status logit; ...`` per key (hf: keys fixed, statuses
-    and logits chosen) and each number field is the logit its line chose."""
+    and logits chosen) and each number field is the logit its line chose. With ``spec``
+    (``commander.weights_check``) a ``dag_check`` comes first: the facts the statuses are
+    read from (``scaffolds.weights_check_steps``; free text without ``scaffold``)."""
     keys = tuple(_WEIGHT_KEY.findall(prompt))
     reasoning = ("reasoning", STATUSES, keys) if scaffold else ("reasoning", TEXT, ())
-    return ReplyFormat((reasoning, *((k, NUMBER, ()) for k in keys)))
+    fields = [reasoning, *((k, NUMBER, ()) for k in keys)]
+    if spec is not None:
+        if len(keys) != len(spec.targets):
+            raise ValueError(f"the report names {len(keys)} weights, the world has "
+                             f"{len(spec.targets)} targets")  # fmt: skip
+        check = ("dag_check", WCHECK, (weights_check(spec, keys),)) if scaffold else (
+            "dag_check", TEXT, ())  # fmt: skip
+        fields.insert(0, check)
+    return ReplyFormat(tuple(fields))
 
 
 # ---- from a config ---------------------------------------------------------------------------
@@ -771,6 +789,7 @@ def settings_from_config(cfg) -> LLMSettings:
     return LLMSettings(
         reflection=cfg.hrl.reflection, stale_steps=cfg.hrl.stale_steps, fallback=c.fallback,
         repair=c.repair, constrain=c.constrain, scaffold=c.scaffold, weights_dag=c.weights_dag,
+        weights_check=c.weights_check,
         timeout_s=c.timeout_s,
         cache_size=c.cache_size,
         cache_path=c.cache_path, cache_invalid=c.cache_invalid, breaker_failures=c.breaker_failures,

@@ -43,6 +43,7 @@ from dagcraft.contracts import QueryRecord
 from dagcraft.services.commander.core import ScriptedWeights
 from dagcraft.services.commander.mixing.budget import finite, guardrail_mask
 from dagcraft.services.commander.mixing.report import weight_key
+from dagcraft.services.commander.scaffolds import drive_steps, weights_check, weights_check_steps
 from dagcraft.world import WorldSpec
 
 MASTERED = 0.95
@@ -147,14 +148,29 @@ def frontier_logits(
     return logits, reasoning + "."
 
 
-def weights_reply(
+def weights_check_text(
     spec: WorldSpec, view: TargetView, display_names: Mapping[str, str] | None = None
 ) -> str:
+    """The facts checklist of a weights reply (``commander.weights_check``): the scaffold's
+    steps (``scaffolds.weights_check_steps``) answered with the truth (the spec's
+    goal-relevant subtasks, the view's mastered ones), so label and scaffold are one form."""
+    names = {**spec.display_names, **(display_names or {})}
+    check = weights_check(spec, [weight_key(names[t.name]) for t in spec.targets])
+    return drive_steps(weights_check_steps(check, truth=(spec.goal_relevant, view.mastered)))[0]
+
+
+def weights_reply(
+    spec: WorldSpec, view: TargetView, display_names: Mapping[str, str] | None = None,
+    *, check: bool = False,
+) -> str:  # fmt: skip
     """The policy's JSON reply (reasoning first, then one integer logit per ``w_<display>`` key
-    in target order: the order the hf backend's constrained format writes)."""
+    in target order: the order the hf backend's constrained format writes); with ``check`` the
+    facts checklist (:func:`weights_check_text`) comes first, as ``dag_check``."""
     names = {**spec.display_names, **(display_names or {})}
     logits, reasoning = frontier_logits(spec, view, display_names)
     out: dict[str, object] = {"reasoning": reasoning}
+    if check:
+        out = {"dag_check": weights_check_text(spec, view, display_names), **out}
     for t in spec.targets:
         out[weight_key(names[t.name])] = int(logits[t.index])
     return json.dumps(out)

@@ -1,0 +1,217 @@
+"""Scaffolds: the reply's reasoning fields in the fine-tuning data's form, as steps.
+
+A scaffold writes a reasoning field one step at a time: the names (items, needs, options,
+weight keys, subtasks) are literals taken from the world / the report, in their order; every
+count, verdict, status and logit is a choice among the values that form allows. The hf
+decoder (``hf.ConstrainedDecoder``, ``commander.scaffold``) lets the model make each choice;
+the labellers make them from the truth, so the training label and the scaffold are one form
+(``truth`` below; docs/finetune.md, "Scaffolded decoding"). Plain Python: no model, no bus.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+# A step is ("lit", text) or ("choice", strings[, truth]); the driver sends the chosen string
+# back. ``truth`` (the labeller's answer) is given by the steps of a checklist made with the
+# truth (``weights_check_steps(..., truth=...)``), so ``drive_steps(steps)`` writes the label.
+
+CHECK_COUNTS = (" 0", " 1")
+CHECK_VERDICTS = (" blocked", " ready")
+WEIGHT_STATUSES = (" trap", " locked", " mastered", " ready", " opening")
+WEIGHT_LOGITS = (" -3", " 0", " 1", " 3")
+
+
+@dataclass(frozen=True)
+class Checklist:
+    """What an assignment scaffold writes: ``items`` = (item, needs, option, agents, how many
+    together) per subtask in topological order; with ``plan`` the allocation trace follows
+    (``finetune.dataset.plan_text``) and the options fields are the plan's."""
+
+    items: tuple
+    n_agents: int
+    idle: str
+    plan: bool = False
+
+
+def checklist_steps(check: Checklist, copies: dict[str, str] | None = None):
+    """The HRL checklist (``dag_check``, style ``named``, or ``plan``) as scaffold steps. The
+    "Feasible" list is the options the model marked ready; with ``plan`` the trace walks them
+    (:func:`plan_steps`) and ``copies`` gets each agent's option."""
+    ready: list[str] = []
+    for i, (item, needs, option, *_) in enumerate(check.items):
+        yield ("lit", ("; " if i else "") + item)
+        if (yield ("choice", CHECK_COUNTS)) == " 1":
+            yield ("lit", " done")
+            continue
+        if needs:
+            yield ("lit", " needs")
+            for n in needs:
+                yield ("lit", f" {n}")
+                yield ("choice", CHECK_COUNTS)
+        if (yield ("choice", CHECK_VERDICTS)) == " ready":
+            ready.append(option)
+            yield ("lit", f" {option}")
+    yield ("lit", f". Feasible: {', '.join(ready) or 'none (all done)'}.")
+    if check.plan:
+        yield from plan_steps(check, ready, {} if copies is None else copies)
+
+
+def plan_steps(check: Checklist, ready: Sequence[str], copies: dict[str, str]):
+    """The allocation trace over the options the model marked ready: for each, the model
+    chooses ``not needed`` or ``by``; the responsible agents, the ``xN`` and the agents still
+    free are literals (the world's, and the bookkeeping of the model's own takes), then it
+    chooses ``wait`` or the first free responsible agents; each agent left over joins a
+    subtask taken that it is responsible for, or idles (its choice). The agents' options go
+    to ``copies`` (``agent_<i>_option``)."""
+    who = {opt: (agents, req) for _, _, opt, agents, req in check.items}
+    free = list(range(check.n_agents))
+    taken: list[str] = []
+    assign: dict[int, str] = {}
+    yield ("lit", " Plan:")
+    for i, opt in enumerate(ready):
+        sep = " " if i == 0 else "; "
+        if not free:
+            yield ("lit", f"{sep}all busy")
+            break
+        yield ("lit", f"{sep}{opt}")
+        if (yield ("choice", (" not needed", " by"))) == " not needed":
+            continue
+        agents, req = who[opt]
+        eligible = [a for a in agents if a in free]
+        got = eligible[:req] if len(eligible) >= req else []
+        times = f" x{req}" if req > 1 else ""
+        yield ("lit", f" {' '.join(map(str, agents))}{times} free {' '.join(map(str, free))} ->")
+        if got and (yield ("choice", (" wait", " " + " ".join(map(str, got))))) != " wait":
+            taken.append(opt)
+            assign.update(dict.fromkeys(got, opt))
+            free = [a for a in free if a not in got]
+        elif not got:
+            yield ("lit", " wait")
+    if not ready:
+        yield ("lit", " nothing to do")
+    yield ("lit", ".")
+    for i, a in enumerate(free):
+        yield ("lit", f" Rest: {a}" if i == 0 else f" {a}")  # the choice before ended with ";"
+        end = "." if i == len(free) - 1 else ";"
+        joins = [f" joins {o}{end}" for o in taken if a in who[o][0]]
+        chosen = yield ("choice", (*joins, f" idle{end}"))
+        assign[a] = chosen.split()[-1][:-1] if chosen.startswith(" joins") else check.idle
+    for a in range(check.n_agents):
+        copies[f"agent_{a}_option"] = assign.get(a, check.idle)
+
+
+def drive_steps(steps, choose=None) -> tuple[str, str]:
+    """Run scaffold ``steps``: ``choose(literal text since the last choice, choices)`` picks
+    each choice (``None``: each step's truth, what the labeller answers). Returns (the whole
+    text, the literal text after the last choice)."""
+    text, lit = "", ""
+    try:
+        step = next(steps)
+        while True:
+            kind, value, *truth = step
+            if kind == "lit":
+                lit += value
+                step = next(steps)
+                continue
+            chosen = truth[0] if choose is None else choose(lit, tuple(value))
+            text, lit = text + lit + chosen, ""
+            step = steps.send(chosen)
+    except StopIteration:
+        pass
+    return text + lit, lit
+
+
+def statuses_steps(keys: Sequence[str], numbers: dict[str, str]):
+    """The Mixing Board's weights reasoning (``key status logit; ...``) as scaffold steps;
+    each key's chosen logit is put in ``numbers`` for the ``copy`` segment of its field."""
+    for i, key in enumerate(keys):
+        yield ("lit", ("; " if i else "") + key)
+        yield ("choice", WEIGHT_STATUSES)
+        numbers[key] = (yield ("choice", WEIGHT_LOGITS)).strip()
+    yield ("lit", ".")
+
+
+# ---- the weights checklist (``commander.weights_check``) ----------------------------------------
+
+FLAGS = (" 0", " 1")
+
+
+@dataclass(frozen=True)
+class WeightsCheck:
+    """What a weights checklist writes, from the world: ``goal`` the terminal subtasks;
+    ``back`` (subtask, the subtasks that need its item) for the others, in reverse
+    topological order (the goal's side first); ``targets`` (weight key, ((subtask, the
+    subtasks whose items it needs), ...)) in target order."""
+
+    goal: tuple[str, ...]
+    back: tuple[tuple[str, tuple[str, ...]], ...]
+    targets: tuple[tuple[str, tuple[tuple[str, tuple[str, ...]], ...]], ...]
+
+
+def weights_check(spec, keys: Sequence[str]) -> WeightsCheck:
+    """The checklist of ``spec`` (a ``WorldSpec``) with its targets' weight ``keys`` (in
+    ``spec.targets`` order, as the report names them: aliases apply)."""
+    goal = tuple(spec.goal_subtasks)
+    users = {s.name: [] for s in spec.subtasks}
+    for s in spec.subtasks:
+        for r in s.requires:
+            users[spec.producer[r].name].append(s.name)
+    back = tuple((n, tuple(users[n])) for n in reversed(spec.topo_order) if n not in goal)
+    needs = {s.name: tuple(spec.producer[r].name for r in s.requires) for s in spec.subtasks}
+    targets = tuple(
+        (key, tuple((n, needs[n]) for n in t.subtasks))
+        for key, t in zip(keys, spec.targets, strict=True)
+    )
+    return WeightsCheck(goal, back if goal else (), targets)
+
+
+def weights_check_steps(check: WeightsCheck, truth: tuple | None = None):
+    """The weights reply's ``dag_check`` as scaffold steps: what the statuses of the reasoning
+    that follows are read from (``mixing.policy``'s table), one fact at a time.
+
+    1. Which subtasks lead to the goal, from the goal's side: ``Toward GOAL: s for u1 1 u2 0
+       -> 1; t for none -> 0; ...``: each subtask's users (the subtasks that need its item),
+       whether each leads to the goal (already decided above it), then whether it does
+       (a trap does not). Without a terminal subtask every subtask counts and this part is
+       left out.
+    2. Per target, its subtasks that lead to the goal (by the model's own part 1), each
+       mastered or not (the report's ``(mastered)`` tag) and, when not, whether each subtask
+       it needs is mastered: ``w_forge: pickaxe 0 needs wood 1 stone 0, sword 1; w_pond:
+       none``.
+
+    ``truth`` = (the goal-relevant subtasks, the mastered ones) gives each choice the
+    labeller's answer (``drive_steps(steps)`` then writes the label)."""
+    relevant, mastered = truth if truth is not None else (frozenset(), frozenset())
+
+    def ask(yes: bool):
+        return ("choice", FLAGS) if truth is None else ("choice", FLAGS, FLAGS[int(yes)])
+
+    useful = set(check.goal)
+    if check.goal:
+        yield ("lit", f"Toward {' '.join(check.goal)}:")
+        for i, (s, users) in enumerate(check.back):
+            yield ("lit", f"{' ' if i == 0 else '; '}{s} for" + ("" if users else " none"))
+            for u in users:
+                yield ("lit", f" {u}")
+                yield ask(u in relevant)
+            yield ("lit", " ->")
+            if (yield ask(s in relevant)) == " 1":
+                useful.add(s)
+        yield ("lit", ".")
+    else:
+        useful = {s for _, subs in check.targets for s, _ in subs}
+    for j, (key, subs) in enumerate(check.targets):
+        yield ("lit", f"{('; ' if j else ' ' if check.goal else '')}{key}:")
+        listed = [(s, needs) for s, needs in subs if s in useful]
+        if not listed:
+            yield ("lit", " none")
+        for i, (s, needs) in enumerate(listed):
+            yield ("lit", f"{',' if i else ''} {s}")
+            if (yield ask(s in mastered)) == " 0" and needs:
+                yield ("lit", " needs")
+                for r in needs:
+                    yield ("lit", f" {r}")
+                    yield ask(r in mastered)
+    yield ("lit", ".")
