@@ -1,0 +1,24 @@
+# HRL (the Meta-Controller) with the checklist adapter (finetune/adapters/smollm2-general-check:
+# trained 2026-12-24 on the plan trace for assignments and the facts checklist for weights)
+# decoded under the plan scaffold. Another world: `--world FILE` (the held-out worlds are in
+# finetune/adapters/smollm2-general/heldout-worlds/; the thesis world is held out too). Its
+# baseline on the same world: configs/hrl_oracle.yaml.
+name: hrl_smollm2_general_check
+mode: hrl
+num_envs: 128
+num_steps: 128
+total_steps: 10000000
+hrl:
+  reflection: true
+ppo:
+  torch_threads: 1
+commander:
+  backend: hf
+  model: smollm2
+  adapter: finetune/adapters/smollm2-general-check
+  scaffold: plan
+  weights_dag: true
+  weights_check: true
+  reasoning_tokens: 384  # the reflection's free text; the scaffolded checklist has no budget
+  timeout_s: 120
+  fallback: previous
