@@ -47,6 +47,12 @@ from pathlib import Path
 from dagcraft.contracts import Trigger
 from dagcraft.services.commander import prompts
 from dagcraft.services.commander.oracle import oracle_plan
+from dagcraft.services.commander.scaffolds import (
+    checklist,
+    checklist_steps,
+    checklist_truth,
+    drive_steps,
+)
 from dagcraft.world import WorldSpec, load_world
 
 TRIGGER_NAMES = {Trigger.NONE: "working", Trigger.SUCCESS: "finished", Trigger.STALE: "stale"}
@@ -82,7 +88,7 @@ class DatasetConfig:
     the decisions, with ``feasible``; copied the values but mapped them to options badly with
     ``inventory``; reached 94.2% with ``checklist`` and 100% with ``named`` (docs/finetune.md).
     ``plan`` is ``named`` followed by the oracle's allocation written step by step
-    (:func:`plan_text`): across worlds a model that reads the checklist right still has to
+    (``scaffolds.plan_steps``): across worlds a model that reads the checklist right still has to
     allocate, and ``named`` goes from the feasible list straight to the options."""
 
     def validate(self) -> None:
@@ -162,7 +168,13 @@ def phases(spec: WorldSpec) -> dict[int, list[int]]:
 
 def dag_check_text(spec: WorldSpec, bits: int, style: str = "named") -> str:
     """The reply's reasoning for the inventory ``bits`` (``DatasetConfig.dag_check``), ending
-    with the options the DAG allows now, in topological order."""
+    with the options the DAG allows now, in topological order (``plan``: then the oracle's
+    allocation). ``named`` and ``plan`` are the hf scaffold's steps answered with the truth
+    (``scaffolds.checklist_steps``, ``plan_steps``): the label and the scaffold are one form."""
+    if style in ("named", "plan"):
+        steps = checklist_steps(checklist(spec, plan=style == "plan"),
+                                truth=checklist_truth(spec, bits))  # fmt: skip
+        return drive_steps(steps)[0]
     order = [spec.subtask_by_name[n] for n in spec.topo_order]
     available = spec.available(bits)
     feasible = [s for s in order if s in available]
@@ -172,9 +184,7 @@ def dag_check_text(spec: WorldSpec, bits: int, style: str = "named") -> str:
     if style == "inventory":
         held = ", ".join(f"{k}: {v}" for k, v in spec.inventory_dict(bits).items())
         return f"{held}. Feasible: {names}."
-    if style == "plan":
-        return f"{dag_check_text(spec, bits, 'named')} {plan_text(spec, bits)}"
-    if style not in ("checklist", "named"):
+    if style != "checklist":
         raise ValueError(f"dag_check: unknown style {style!r} (allowed: {', '.join(DAG_CHECKS)})")
     inv = spec.inventory_dict(bits)
     steps = []
@@ -183,56 +193,9 @@ def dag_check_text(spec: WorldSpec, bits: int, style: str = "named") -> str:
             steps.append(f"{s.produces} 1 done")
             continue
         needs = "".join(f" {n} {inv[n]}" for n in s.requires)
-        ready = all(inv[n] for n in s.requires)
-        verdict = "blocked"
-        if ready:
-            verdict = f"ready {s.option}" if style == "named" else "ready"
+        verdict = "ready" if all(inv[n] for n in s.requires) else "blocked"
         steps.append(f"{s.produces} 0{' needs' + needs if needs else ''} {verdict}")
     return f"{'; '.join(steps)}. Feasible: {names}."
-
-
-def plan_text(spec: WorldSpec, bits: int) -> str:
-    """The oracle's allocation (``oracle.oracle_plan``) for the inventory ``bits``, one step
-    per feasible subtask in topological order, then the agents left over:
-
-        Plan: MINE_IRON by 0 1 free 0 1 -> 0; BUILD_BRIDGE not needed; CRAFT_SWORD by 0 1 x2
-        free 1 -> wait. Rest: 1 joins MINE_IRON.
-
-    A step names the subtask's responsible agents (the system prompt's "by agent ..."), how
-    many must work together (``x2``), the agents still free and the ones it takes (``wait``:
-    too few free for it); ``not needed``: the goal does not need its item now (a trap, or a
-    prerequisite of an item already had). When no agent is left the walk stops (``all
-    busy``). An agent left over joins the first subtask taken that it is responsible for, or
-    idles. Every word is one lookup in the prompt or in the steps before it; the options that
-    follow in the reply are the plan's (a test checks it equals the oracle's on every
-    reachable state of the suite's worlds)."""
-    order = [spec.subtask_by_name[n] for n in spec.topo_order]
-    available = spec.available(bits)
-    needed = spec.still_needed(bits)
-    free = list(range(spec.n_agents))
-    taken, steps = [], []
-    for s in (s for s in order if s in available):
-        if not free:
-            steps.append("all busy")
-            break
-        if s.name not in needed:
-            steps.append(f"{s.option} not needed")
-            continue
-        eligible = [a for a in s.agents if a in free]
-        by = " ".join(str(a) for a in s.agents)
-        times = f" x{s.agents_required}" if s.agents_required > 1 else ""
-        got = eligible[: s.agents_required] if len(eligible) >= s.agents_required else []
-        step = f"{s.option} by {by}{times} free {' '.join(str(a) for a in free)} -> "
-        steps.append(step + (" ".join(str(a) for a in got) if got else "wait"))
-        if got:
-            taken.append(s)
-            free = [a for a in free if a not in got]
-    rest = []
-    for a in free:
-        joined = next((s for s in taken if a in s.agents), None)
-        rest.append(f"{a} joins {joined.option}" if joined is not None else f"{a} idle")
-    text = f"Plan: {'; '.join(steps) or 'nothing to do'}."
-    return text + (f" Rest: {'; '.join(rest)}." if rest else "")
 
 
 def diagnosis_text(spec: WorldSpec, option: int, bits: int) -> str:

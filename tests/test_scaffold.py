@@ -26,7 +26,6 @@ from dagcraft.services.commander.llm import (
     LLMBackend,
     LLMSettings,
     assignment_format,
-    checklist_items,
     constrained_segments,
     settings_from_config,
     weights_format,
@@ -34,6 +33,7 @@ from dagcraft.services.commander.llm import (
 from dagcraft.services.commander.mixing import parse_weights_reply, situation_report
 from dagcraft.services.commander.mixing.policy import frontier_logits, view_from_completion
 from dagcraft.services.commander.mixing.report import weight_key
+from dagcraft.services.commander.scaffolds import checklist_items
 from dagcraft.world import load_world, parse_world_text
 from dagcraft.worldgen import GenParams, generate_text
 
@@ -82,30 +82,45 @@ def _check(spec, plan: bool = False) -> scaffolds.Checklist:
 
 
 @pytest.mark.parametrize("spec", [THESIS, _generated()], ids=["thesis", "generated"])
-def test_the_checklist_scaffold_writes_the_datasets_checklist_for_every_state(spec):
+def test_the_checklist_label_states_the_inventory_and_the_dags_feasible_set(spec):
+    """The ``named`` label (the scaffold answered with the truth) writes each item's count as
+    the inventory has it, ``ready`` exactly for the DAG-feasible subtasks and lists their
+    options as feasible; led by the label's choices, the scaffold writes the same text."""
     states = list(spec.reachable_inventories())
     assert states
+    order = [spec.subtask_by_name[n] for n in spec.topo_order]
     for bits in states:
-        target = dag_check_text(spec, bits, "named")
-        assert drive(scaffolds.checklist_steps(_check(spec)), follow(target)) == target
+        label = dag_check_text(spec, bits, "named")
+        inv = spec.inventory_dict(bits)
+        lines = label.split(". Feasible: ")[0].split("; ")
+        assert [int(line.split()[1]) for line in lines] == [inv[s.produces] for s in order]
+        feasible = [s.option for s in order if s in spec.available(bits)]
+        assert [line.split()[-1] for line in lines if " ready " in line] == feasible
+        assert label.endswith(f"Feasible: {', '.join(feasible) or 'none (all done)'}.")
+        assert drive(scaffolds.checklist_steps(_check(spec)), follow(label)) == label
 
 
 @pytest.mark.parametrize("spec", [THESIS, _generated(), _generated(traps=2)],
                          ids=["thesis", "generated", "traps"])  # fmt: skip
-def test_the_plan_scaffold_writes_the_trace_and_the_oracles_options(spec):
-    """Led by the label's choices, the plan scaffold writes the dataset's ``plan`` text, and
-    the options it copies into the agents' fields are the oracle's plan."""
+def test_the_plan_label_is_the_oracles_plan_and_the_scaffold_writes_it(spec):
+    """Answered with the truth, the plan steps give every agent the oracle's option
+    (``oracle_plan``: separate code); led by that label's choices (no truth), the scaffold
+    writes the same text and copies the same options."""
     from dagcraft.services.commander.oracle import oracle_plan
 
     for bits in spec.reachable_inventories():
-        target = dag_check_text(spec, bits, "plan")
+        truth: dict[str, str] = {}
+        label, _ = scaffolds.drive_steps(scaffolds.checklist_steps(
+            _check(spec, plan=True), truth, truth=scaffolds.checklist_truth(spec, bits)))  # fmt: skip
+        assert label == dag_check_text(spec, bits, "plan")
+        plan = oracle_plan(spec, bits)
+        assert truth == {f"agent_{a}_option": spec.options[o].name for a, o in enumerate(plan)}
         copies: dict[str, str] = {}
         assert (
-            drive(scaffolds.checklist_steps(_check(spec, plan=True), copies), follow(target))
-            == target
+            drive(scaffolds.checklist_steps(_check(spec, plan=True), copies), follow(label))
+            == label
         )
-        plan = oracle_plan(spec, bits)
-        assert copies == {f"agent_{a}_option": spec.options[o].name for a, o in enumerate(plan)}
+        assert copies == truth
 
 
 def test_the_plan_scaffold_copies_the_models_own_plan_right_or_wrong():

@@ -42,7 +42,7 @@ from dagcraft.services.commander import prompts
 from dagcraft.services.commander.core import Backend
 from dagcraft.services.commander.oracle import oracle_plan
 from dagcraft.services.commander.replies import ParsedReply, ReplyError, parse_assignment
-from dagcraft.services.commander.scaffolds import Checklist, weights_check
+from dagcraft.services.commander.scaffolds import checklist, weights_check
 from dagcraft.text import clean_text, clean_tree
 from dagcraft.world import WorldSpec
 
@@ -109,16 +109,6 @@ def constrained_segments(fmt: ReplyFormat, text_tokens: int) -> list:
     return segs
 
 
-def checklist_items(spec: WorldSpec) -> tuple[tuple, ...]:
-    """(item, needs, option, agents, how many together) per subtask in topological order:
-    what the dag_check checklist (``finetune.dataset.dag_check_text``, ``named`` / ``plan``)
-    that a scaffold writes takes from the world."""
-    order = [spec.subtask_by_name[n] for n in spec.topo_order]
-    return tuple(
-        (s.produces, tuple(s.requires), s.option, tuple(s.agents), s.agents_required) for s in order
-    )
-
-
 def assignment_format(spec: WorldSpec, *, reflection: bool, bits: int | None = None,
                       scaffold: str = "off") -> ReplyFormat:  # fmt: skip
     """The assignment reply; with ``bits`` the choices are only the DAG-feasible options; with
@@ -134,9 +124,7 @@ def assignment_format(spec: WorldSpec, *, reflection: bool, bits: int | None = N
             )
             fields.append((key, PLANNED if scaffold == "plan" else CHOICE, names))
         elif scaffold != "off" and key == prompts.DAG_CHECK:
-            check = Checklist(checklist_items(spec), spec.n_agents, spec.idle_option,
-                              plan=scaffold == "plan")  # fmt: skip
-            fields.append((key, CHECKLIST, (check,)))
+            fields.append((key, CHECKLIST, (checklist(spec, plan=scaffold == "plan"),)))
         else:
             fields.append((key, TEXT, ()))
     return ReplyFormat(tuple(fields))

@@ -14,8 +14,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 # A step is ("lit", text) or ("choice", strings[, truth]); the driver sends the chosen string
-# back. ``truth`` (the labeller's answer) is given by the steps of a checklist made with the
-# truth (``weights_check_steps(..., truth=...)``), so ``drive_steps(steps)`` writes the label.
+# back. Steps made with the truth (the ``truth`` argument) carry the labeller's answer with each
+# choice, so ``drive_steps(steps)`` writes the training label: label and scaffold are one form.
 
 CHECK_COUNTS = (" 0", " 1")
 CHECK_VERDICTS = (" blocked", " ready")
@@ -23,11 +23,16 @@ WEIGHT_STATUSES = (" trap", " locked", " mastered", " ready", " opening")
 WEIGHT_LOGITS = (" -3", " 0", " 1", " 3")
 
 
+def _choice(choices: tuple[str, ...], answer: str | None = None):
+    """A choice step; with the labeller's ``answer`` when the steps know the truth."""
+    return ("choice", choices) if answer is None else ("choice", choices, answer)
+
+
 @dataclass(frozen=True)
 class Checklist:
     """What an assignment scaffold writes: ``items`` = (item, needs, option, agents, how many
     together) per subtask in topological order; with ``plan`` the allocation trace follows
-    (``finetune.dataset.plan_text``) and the options fields are the plan's."""
+    (:func:`plan_steps`) and the options fields are the plan's."""
 
     items: tuple
     n_agents: int
@@ -35,36 +40,84 @@ class Checklist:
     plan: bool = False
 
 
-def checklist_steps(check: Checklist, copies: dict[str, str] | None = None):
-    """The HRL checklist (``dag_check``, style ``named``, or ``plan``) as scaffold steps. The
-    "Feasible" list is the options the model marked ready; with ``plan`` the trace walks them
-    (:func:`plan_steps`) and ``copies`` gets each agent's option."""
+def checklist_items(spec) -> tuple[tuple, ...]:
+    """(item, needs, option, agents, how many together) per subtask of ``spec`` (a
+    ``WorldSpec``) in topological order: what the checklist takes from the world."""
+    order = [spec.subtask_by_name[n] for n in spec.topo_order]
+    return tuple(
+        (s.produces, tuple(s.requires), s.option, tuple(s.agents), s.agents_required) for s in order
+    )
+
+
+def checklist(spec, *, plan: bool = False) -> Checklist:
+    return Checklist(checklist_items(spec), spec.n_agents, spec.idle_option, plan=plan)
+
+
+def checklist_truth(spec, bits: int) -> tuple[frozenset[str], frozenset[str]]:
+    """The labeller's facts for the inventory ``bits``: (the items had, the options whose
+    subtask the goal still needs: ``WorldSpec.still_needed``)."""
+    needed = spec.still_needed(bits)
+    return frozenset(spec.names(bits)), frozenset(
+        s.option for s in spec.subtasks if s.name in needed
+    )
+
+
+def checklist_steps(check: Checklist, copies: dict[str, str] | None = None,
+                    truth: tuple | None = None):  # fmt: skip
+    """The HRL checklist (``dag_check``, style ``named``, or ``plan``) as scaffold steps, one
+    line per subtask in topological order:
+
+        wood 1 done; pickaxe 0 needs wood 1 stone 0 blocked; bridge 0 needs wood 1 ready
+        BUILD_BRIDGE; ... Feasible: BUILD_BRIDGE, ...
+
+    The item, its needs and its option are the world's; each count and verdict a choice. The
+    "Feasible" list is the options marked ready; with ``plan`` the trace walks them
+    (:func:`plan_steps`) and ``copies`` gets each agent's option. ``truth``
+    (:func:`checklist_truth`) answers each choice as the labeller does."""
+    have = truth[0] if truth is not None else None
+
+    def count(item: str):
+        return _choice(CHECK_COUNTS, None if have is None else CHECK_COUNTS[item in have])
+
     ready: list[str] = []
     for i, (item, needs, option, *_) in enumerate(check.items):
         yield ("lit", ("; " if i else "") + item)
-        if (yield ("choice", CHECK_COUNTS)) == " 1":
+        if (yield count(item)) == " 1":
             yield ("lit", " done")
             continue
         if needs:
             yield ("lit", " needs")
             for n in needs:
                 yield ("lit", f" {n}")
-                yield ("choice", CHECK_COUNTS)
-        if (yield ("choice", CHECK_VERDICTS)) == " ready":
+                yield count(n)
+        ok = None if have is None else CHECK_VERDICTS[all(n in have for n in needs)]
+        if (yield _choice(CHECK_VERDICTS, ok)) == " ready":
             ready.append(option)
             yield ("lit", f" {option}")
     yield ("lit", f". Feasible: {', '.join(ready) or 'none (all done)'}.")
     if check.plan:
-        yield from plan_steps(check, ready, {} if copies is None else copies)
+        yield from plan_steps(check, ready, {} if copies is None else copies,
+                              needed=None if truth is None else truth[1])  # fmt: skip
 
 
-def plan_steps(check: Checklist, ready: Sequence[str], copies: dict[str, str]):
-    """The allocation trace over the options the model marked ready: for each, the model
-    chooses ``not needed`` or ``by``; the responsible agents, the ``xN`` and the agents still
-    free are literals (the world's, and the bookkeeping of the model's own takes), then it
-    chooses ``wait`` or the first free responsible agents; each agent left over joins a
-    subtask taken that it is responsible for, or idles (its choice). The agents' options go
-    to ``copies`` (``agent_<i>_option``)."""
+def plan_steps(check: Checklist, ready: Sequence[str], copies: dict[str, str],
+               needed: frozenset[str] | None = None):  # fmt: skip
+    """The allocation trace over the options marked ready, in order, then the agents left
+    over (the oracle's allocation, ``oracle.oracle_plan``, written out):
+
+        Plan: MINE_IRON by 0 1 free 0 1 -> 0; BUILD_BRIDGE not needed; CRAFT_SWORD by 0 1 x2
+        free 1 -> wait. Rest: 1 joins MINE_IRON.
+
+    For each option the choice is ``not needed`` (the goal does not need its item now: a trap,
+    or a prerequisite of an item already had) or ``by``; the responsible agents, the ``xN``
+    (how many must work together) and the agents still free are literals (the world's, and the
+    bookkeeping of the takes so far); then ``wait`` (too few free: a literal) or the first free
+    responsible agents, or ``wait`` by choice. When no agent is left the walk stops (``all
+    busy``). Each agent left over joins a subtask taken that it is responsible for, or idles.
+    The agents' options go to ``copies`` (``agent_<i>_option``). ``needed`` (the options the
+    goal still needs) answers each choice as the oracle does: a needed option takes its agents
+    whenever enough are free, a leftover agent joins the first subtask taken that it is
+    responsible for."""
     who = {opt: (agents, req) for _, _, opt, agents, req in check.items}
     free = list(range(check.n_agents))
     taken: list[str] = []
@@ -76,14 +129,16 @@ def plan_steps(check: Checklist, ready: Sequence[str], copies: dict[str, str]):
             yield ("lit", f"{sep}all busy")
             break
         yield ("lit", f"{sep}{opt}")
-        if (yield ("choice", (" not needed", " by"))) == " not needed":
+        step = (" not needed", " by")
+        if (yield _choice(step, None if needed is None else step[opt in needed])) == step[0]:
             continue
         agents, req = who[opt]
         eligible = [a for a in agents if a in free]
         got = eligible[:req] if len(eligible) >= req else []
         times = f" x{req}" if req > 1 else ""
         yield ("lit", f" {' '.join(map(str, agents))}{times} free {' '.join(map(str, free))} ->")
-        if got and (yield ("choice", (" wait", " " + " ".join(map(str, got))))) != " wait":
+        take = (" wait", " " + " ".join(map(str, got)))
+        if got and (yield _choice(take, None if needed is None else take[1])) != " wait":
             taken.append(opt)
             assign.update(dict.fromkeys(got, opt))
             free = [a for a in free if a not in got]
@@ -95,8 +150,8 @@ def plan_steps(check: Checklist, ready: Sequence[str], copies: dict[str, str]):
     for i, a in enumerate(free):
         yield ("lit", f" Rest: {a}" if i == 0 else f" {a}")  # the choice before ended with ";"
         end = "." if i == len(free) - 1 else ";"
-        joins = [f" joins {o}{end}" for o in taken if a in who[o][0]]
-        chosen = yield ("choice", (*joins, f" idle{end}"))
+        options = (*(f" joins {o}{end}" for o in taken if a in who[o][0]), f" idle{end}")
+        chosen = yield _choice(options, None if needed is None else options[0])
         assign[a] = chosen.split()[-1][:-1] if chosen.startswith(" joins") else check.idle
     for a in range(check.n_agents):
         copies[f"agent_{a}_option"] = assign.get(a, check.idle)
@@ -186,7 +241,7 @@ def weights_check_steps(check: WeightsCheck, truth: tuple | None = None):
     relevant, mastered = truth if truth is not None else (frozenset(), frozenset())
 
     def ask(yes: bool):
-        return ("choice", FLAGS) if truth is None else ("choice", FLAGS, FLAGS[int(yes)])
+        return _choice(FLAGS, None if truth is None else FLAGS[int(yes)])
 
     useful = set(check.goal)
     if check.goal:
