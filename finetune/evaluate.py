@@ -415,7 +415,7 @@ def scripted_reply(spec: WorldSpec, messages: list[dict], meta: Mapping) -> str:
 
     prompt = messages[-2]["content"]
     if kind_of(meta) == "weights":
-        return FrontierWeights(spec).ask_weights(prompt)[0]
+        return FrontierWeights(spec, check=bool(meta.get("check"))).ask_weights(prompt)[0]
     line = next(x for x in prompt.splitlines() if x.startswith("Inventory: "))
     inv = json.loads(line[len("Inventory: ") :])
     bits = spec.bits(k for k, v in inv.items() if v)

@@ -27,6 +27,7 @@ from dagcraft.services.commander.mixing.policy import (
     statuses,
     view_from_completion,
     view_from_report,
+    weights_check_text,
     weights_reply,
 )
 from dagcraft.services.commander.mixing.report import (
@@ -172,6 +173,10 @@ def test_both_query_kinds_with_labels_the_commander_reads(small):
             assert msgs[0]["content"] == prompts.weights_system_prompt(spec)
             assert parse_weights_reply(msgs[-1]["content"], spec).logits.tolist() == m["label"]
             assert FrontierWeights(spec).ask_weights(msgs[1]["content"])[0] == msgs[-1]["content"]
+            checked = FrontierWeights(spec, check=True).ask_weights(msgs[1]["content"])[0]
+            view = view_from_report(msgs[1]["content"], spec)
+            assert json.loads(checked) == {"dag_check": weights_check_text(spec, view),
+                                           **json.loads(msgs[-1]["content"])}  # fmt: skip
             assert m["weights"] == pytest.approx(
                 mw.applied_weights(spec, m["label"], m["allowed"]).tolist(), abs=1e-6
             )

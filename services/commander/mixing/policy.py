@@ -178,9 +178,14 @@ def weights_reply(
 
 class FrontierWeights(ScriptedWeights):
     """The frontier policy as a commander backend: it reads each situation report (what an
-    LLM is shown) and answers the policy's reply, through the same parsing as an LLM's."""
+    LLM is shown) and answers the policy's reply, through the same parsing as an LLM's;
+    with ``check`` the reply starts with the facts checklist (the ``weights_check`` data)."""
 
     name = "scripted-frontier"
+
+    def __init__(self, spec: WorldSpec, *, check: bool = False):
+        super().__init__(spec)
+        self.check = check
 
     def scripted_logits(self) -> tuple[np.ndarray, str]:
         """The policy before any progress (nothing mastered, the guardrail's locks)."""
@@ -189,6 +194,6 @@ class FrontierWeights(ScriptedWeights):
     def ask_weights(self, prompt: str) -> tuple[str, bool]:
         self.calls += 1
         view = view_from_report(prompt, self.spec, self.display_names)
-        text = weights_reply(self.spec, view, self.display_names)
+        text = weights_reply(self.spec, view, self.display_names, check=self.check)
         self._records.append(QueryRecord("weights", self.name, prompt=prompt, raw_reply=text))
         return text, False
