@@ -297,6 +297,12 @@ class CommanderConfig:
     (5.4) lists no DAG: false reproduces that prompt (and is what adapters trained before
     2026-12-22 saw). On a world the model never saw, the report alone does not say which
     targets are traps or which come next (docs/decisions.md)."""
+    scaffold_needs: str = "choose"
+    """hf, under ``scaffold``: 'choose' (each need's count in the checklist is the model's
+    choice, as written in training) or 'copy' (it is the count the model gave that item on its
+    own line above: bookkeeping of its own counts, as the plan's free agents are; a model that
+    misread an item misreads it everywhere, and one that read it right cannot contradict
+    itself). The training text is the same either way (docs/finetune.md)."""
     weights_check: bool = False
     """A weights reply starts with a ``dag_check`` field: the facts its statuses are read from,
     one at a time (which subtasks lead to the goal, from the goal's side; per target, which of
@@ -394,6 +400,8 @@ class TrainConfig:
              "must be 'names' or 'feasible'"),
             (self.commander.scaffold in ("off", "named", "plan"), "commander.scaffold",
              f"must be 'off', 'named' or 'plan', got {self.commander.scaffold!r}"),
+            (self.commander.scaffold_needs in ("choose", "copy"), "commander.scaffold_needs",
+             f"must be 'choose' or 'copy', got {self.commander.scaffold_needs!r}"),
             (self.commander.json_mode in ("schema", "object", "none"), "commander.json_mode",
              "must be 'schema', 'object' or 'none'"),
             (self.commander.scripted_policy in ("hierarchy", "frontier"),

@@ -91,7 +91,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="comma list of decoding modes: constrained, greedy, feasible "
                         "(constrained to the DAG's options, the commander's constrain: feasible), "
                         "scaffold (constrained, the reasoning written as the data's checklists: "
-                        "the commander's scaffold: true), scripted (the labellers' own replies: no model)")  # fmt: skip
+                        "the commander's scaffold: named|plan), scripted (the labellers' own replies: no model)")  # fmt: skip
+    q.add_argument("--scaffold-needs", choices=("choose", "copy"), default="choose",
+                   help="scaffold mode: each need's count chosen (default) or copied from the "
+                        "item's own line (the commander's scaffold_needs)")  # fmt: skip
     q.add_argument("--no-base", action="store_true", help="skip the base model")
     q.add_argument("--out", type=Path, default=None, help="JSON report (default: beside adapter)")
     q.add_argument("--threads", type=int, default=None, help="torch threads")
@@ -147,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
             per_world=args.per_world, seed=args.seed, text_tokens=args.text_tokens,
             max_new_tokens=args.max_new_tokens,
             weights_dag=None if args.weights_prompt is None else args.weights_prompt == "dag",
+            scaffold_needs=args.scaffold_needs,
         )  # fmt: skip
         print_table(report)
         if args.json:

@@ -85,14 +85,15 @@ longest checklist (the ``named`` style, an SOA-corrupted inventory) is ~140 Smol
 
 
 def reply_segments(spec: WorldSpec, *, reflection: bool, text_tokens: int = TEXT_TOKENS,
-                   bits: int | None = None, scaffold: str = "off"):  # fmt: skip
+                   bits: int | None = None, scaffold: str = "off", copy_needs: bool = False):  # fmt: skip
     """The constrained template of a reply, exactly the hf backend's
     (``llm.assignment_format`` + ``llm.constrained_segments``): the dataset's keys in its order,
     free text for reasoning keys, a choice of option names (with ``bits``: only the options the
     DAG allows for that inventory, the commander's ``constrain: feasible``)."""
     from dagcraft.services.commander.llm import assignment_format, constrained_segments
 
-    fmt = assignment_format(spec, reflection=reflection, bits=bits, scaffold=scaffold)
+    fmt = assignment_format(spec, reflection=reflection, bits=bits, scaffold=scaffold,
+                            copy_needs=copy_needs)  # fmt: skip
     return constrained_segments(fmt, text_tokens)
 
 
@@ -169,9 +170,10 @@ class _Scorer:
         return self._decoder
 
     def constrained(self, messages: list[dict], reflection: bool, bits: int | None = None,
-                    scaffold: str = "off") -> str:  # fmt: skip
+                    scaffold: str = "off", copy_needs: bool = False) -> str:  # fmt: skip
         segs = reply_segments(self.spec, reflection=reflection, bits=bits,
-                              text_tokens=self.text_tokens, scaffold=scaffold)  # fmt: skip
+                              text_tokens=self.text_tokens, scaffold=scaffold,
+                              copy_needs=copy_needs)  # fmt: skip
         return self.decoder.render(messages[:-1], segs)
 
     def constrained_weights(self, messages: list[dict], scaffold: bool = False,
@@ -351,13 +353,15 @@ def _spec_for(meta: Mapping, spec: WorldSpec | None, specs: Mapping[str, WorldSp
 def score_model(model, tok, spec: WorldSpec | None, records: Sequence[dict], train_bits: set[int],
                 modes: Sequence[str], label: str = "", *, specs: Mapping[str, WorldSpec] | None = None,
                 train_worlds: set[str] = frozenset(), text_tokens: int | None = None,
-                max_new_tokens: int | None = None, scaffold_style: str = "named") -> dict:  # fmt: skip
+                max_new_tokens: int | None = None, scaffold_style: str = "named",
+                scaffold_needs: str = "choose") -> dict:  # fmt: skip
     """Every metric for one model over ``records`` (dataset lines with their meta); ``specs``
     gives each world's spec by name (records across worlds), ``spec`` the one world's.
     ``text_tokens``: the constrained free-text budget per reasoning key (default
     :data:`TEXT_TOKENS`, across worlds :data:`TEXT_TOKENS_WORLDS`); ``max_new_tokens``: the
     greedy replies' (default :data:`GREEDY_TOKENS`); ``scaffold_style``: the ``scaffold`` mode's
-    (``named`` or ``plan``, the dag_check style the model was trained on)."""
+    (``named`` or ``plan``, the dag_check style the model was trained on); ``scaffold_needs``:
+    its need counts (``commander.scaffold_needs``)."""
     from tqdm import tqdm
 
     specs = specs or {}
@@ -390,7 +394,7 @@ def score_model(model, tok, spec: WorldSpec | None, records: Sequence[dict], tra
                 bits = meta["bits"] if mode == "feasible" else None
                 style = scaffold_style if mode == "scaffold" else "off"
                 text = scorer.constrained(msgs, bool(meta["reflection_prompt"]), bits,
-                                          scaffold=style)  # fmt: skip
+                                          scaffold=style, copy_needs=scaffold_needs == "copy")  # fmt: skip
             row[mode] = {"reply": text, "outcome": outcome(w, text, meta),
                          "reasoning": reasoning_match(text, msgs[-1]["content"])}  # fmt: skip
         decoder = scorer._decoder
@@ -546,7 +550,8 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
              base_report: str | Path | None = None,
              worlds: str | Path | None = None, per_world: int | None = None,
              seed: int = 0, text_tokens: int | None = None,
-             max_new_tokens: int | None = None, weights_dag: bool | None = None) -> dict:  # fmt: skip
+             max_new_tokens: int | None = None, weights_dag: bool | None = None,
+             scaffold_needs: str = "choose") -> dict:  # fmt: skip
     """Score the base model and/or the adapter on ``val.jsonl`` (or a per-phase subset), or on
     the worlds of the folder ``worlds`` (``per_world`` examples of each); write and return the
     report. ``base_report`` reuses the base model's scores from an earlier run. The
@@ -595,7 +600,8 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
                     "worlds": str(worlds) if worlds is not None else None,
                     "world_names": names, "per_world": per_world, "seed": seed,
                     "text_tokens": text_tokens, "max_new_tokens": max_new_tokens,
-                    "scaffold_style": scaffold_style, "weights_dag": weights_dag,
+                    "scaffold_style": scaffold_style, "scaffold_needs": scaffold_needs,
+                    "weights_dag": weights_dag,
                     "n": len(records), "modes": list(modes), "models": {}}  # fmt: skip
     runs = ([("base", None)] if include_base or adapter is None else []) + (
         [("adapter", adapter)] if adapter else []
@@ -637,7 +643,8 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
                                                  train_worlds=train_worlds,
                                                  text_tokens=text_tokens,
                                                  max_new_tokens=max_new_tokens,
-                                                 scaffold_style=scaffold_style)  # fmt: skip
+                                                 scaffold_style=scaffold_style,
+                                                 scaffold_needs=scaffold_needs)  # fmt: skip
             del model
     if "scripted" in modes:
         report["models"]["scripted"] = score_scripted(spec, records, train_bits, specs=specs,

@@ -123,6 +123,49 @@ def test_the_plan_label_is_the_oracles_plan_and_the_scaffold_writes_it(spec):
         assert copies == truth
 
 
+def _n_choices(steps) -> int:
+    """How many choices steps made with the truth ask (each answered with its truth)."""
+    n, step = 0, next(steps)
+    try:
+        while True:
+            if step[0] == "choice":
+                n += 1
+                step = steps.send(step[2])
+            else:
+                step = next(steps)
+    except StopIteration:
+        return n
+
+
+@pytest.mark.parametrize("spec", [THESIS, _generated(traps=2)], ids=["thesis", "traps"])
+def test_with_copy_needs_the_scaffold_writes_the_label_and_repeats_the_models_counts(spec):
+    """``copy_needs``: led by the label's choices the scaffold writes the same label with
+    fewer choices (a need's count is a literal); a model that misreads an item gets that
+    count wherever the item is needed, never a second, different one."""
+    for bits in spec.reachable_inventories():
+        label = dag_check_text(spec, bits, "plan")
+        truth = scaffolds.checklist_truth(spec, bits)
+        copied = _n_choices(scaffolds.checklist_steps(
+            scaffolds.checklist(spec, plan=True, copy_needs=True), truth=truth))  # fmt: skip
+        chosen = _n_choices(scaffolds.checklist_steps(_check(spec, plan=True), truth=truth))
+        needs = sum(len(n) for item, n, *_ in checklist_items(spec) if not bits >> spec.item_index[item] & 1)  # fmt: skip
+        assert chosen - copied == needs
+        check = scaffolds.checklist(spec, plan=True, copy_needs=True)
+        assert drive(scaffolds.checklist_steps(check), follow(label)) == label
+    first = checklist_items(spec)[0][0]  # a root item, needed below
+    users = [item for item, needs, *_ in checklist_items(spec) if first in needs]
+    assert users
+
+    def misread(prefix, choices):  # the first item read as 1 (had), every other item as 0
+        if choices == scaffolds.CHECK_COUNTS:
+            return " 1" if prefix == first else " 0"
+        return choices[0]
+
+    text = drive(scaffolds.checklist_steps(scaffolds.checklist(spec, copy_needs=True)), misread)
+    assert text.startswith(f"{first} 1 done")
+    assert re.findall(rf" {first} ([01])", text) == ["1"] * len(users)
+
+
 def test_the_plan_scaffold_copies_the_models_own_plan_right_or_wrong():
     """A model that calls everything ready and needed gets what its trace says, not the
     oracle's plan: the fields are its decisions."""
@@ -263,12 +306,14 @@ def test_scaffold_decoding_feeds_exactly_the_training_texts_tokens():
             logits[0, 0, self.full[len(self.fed)]] = 10.0
             return SimpleNamespace(logits=logits, cache=Cache())
 
+    records += [(r, "plan-copy") for r, style in records if style == "plan"]
     for rec, style in records:
         msgs, meta = rec["messages"], rec["meta"]
         full = tok.apply_chat_template(msgs, tokenize=True)
         full = list(full["input_ids"] if hasattr(full, "input_ids") or isinstance(full, dict) else full)  # fmt: skip
         if meta["kind"] == "options":
-            fmt = assignment_format(spec, reflection=meta["reflection_prompt"], scaffold=style)
+            fmt = assignment_format(spec, reflection=meta["reflection_prompt"],
+                                    scaffold=style.split("-")[0], copy_needs=style.endswith("-copy"))  # fmt: skip
         else:
             fmt = weights_format(msgs[-2]["content"], scaffold=True,
                                  spec=spec if style == "check" else None)  # fmt: skip

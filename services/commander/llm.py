@@ -110,7 +110,7 @@ def constrained_segments(fmt: ReplyFormat, text_tokens: int) -> list:
 
 
 def assignment_format(spec: WorldSpec, *, reflection: bool, bits: int | None = None,
-                      scaffold: str = "off") -> ReplyFormat:  # fmt: skip
+                      scaffold: str = "off", copy_needs: bool = False) -> ReplyFormat:  # fmt: skip
     """The assignment reply; with ``bits`` the choices are only the DAG-feasible options; with
     ``scaffold`` ``named`` the dag_check is the world's checklist (hf: names fixed, counts
     chosen), with ``plan`` the allocation trace follows and the options are the trace's."""
@@ -124,7 +124,8 @@ def assignment_format(spec: WorldSpec, *, reflection: bool, bits: int | None = N
             )
             fields.append((key, PLANNED if scaffold == "plan" else CHOICE, names))
         elif scaffold != "off" and key == prompts.DAG_CHECK:
-            fields.append((key, CHECKLIST, (checklist(spec, plan=scaffold == "plan"),)))
+            check = checklist(spec, plan=scaffold == "plan", copy_needs=copy_needs)
+            fields.append((key, CHECKLIST, (check,)))
         else:
             fields.append((key, TEXT, ()))
     return ReplyFormat(tuple(fields))
@@ -160,6 +161,7 @@ class LLMSettings:
     scaffold: str = "off"  # hf: "named" | "plan": the reasoning as the data's checklists
     weights_dag: bool = True  # a weight query's chat starts with the DAG's system turn
     weights_check: bool = False  # a weights reply starts with the facts checklist (dag_check)
+    scaffold_needs: str = "choose"  # "copy": a need's count repeats the item's own line
     timeout_s: float = 30.0
     cache_size: int = 4096
     cache_path: str | None = None
@@ -407,6 +409,7 @@ class LLMBackend(Backend):
             reflection=reflect,
             bits=ps.bits if self.s.constrain == "feasible" else None,
             scaffold=self.s.scaffold,
+            copy_needs=self.s.scaffold_needs == "copy",
         )
         out = _Outcome(None)
         convo = list(msgs)
@@ -777,7 +780,7 @@ def settings_from_config(cfg) -> LLMSettings:
     return LLMSettings(
         reflection=cfg.hrl.reflection, stale_steps=cfg.hrl.stale_steps, fallback=c.fallback,
         repair=c.repair, constrain=c.constrain, scaffold=c.scaffold, weights_dag=c.weights_dag,
-        weights_check=c.weights_check,
+        weights_check=c.weights_check, scaffold_needs=c.scaffold_needs,
         timeout_s=c.timeout_s,
         cache_size=c.cache_size,
         cache_path=c.cache_path, cache_invalid=c.cache_invalid, breaker_failures=c.breaker_failures,

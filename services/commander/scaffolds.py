@@ -38,6 +38,9 @@ class Checklist:
     n_agents: int
     idle: str
     plan: bool = False
+    copy_needs: bool = False
+    """Each need's count is the count this checklist gave that item above (the bookkeeping of
+    the model's own counts, as the plan's free agents are), not a second choice."""
 
 
 def checklist_items(spec) -> tuple[tuple, ...]:
@@ -49,8 +52,9 @@ def checklist_items(spec) -> tuple[tuple, ...]:
     )
 
 
-def checklist(spec, *, plan: bool = False) -> Checklist:
-    return Checklist(checklist_items(spec), spec.n_agents, spec.idle_option, plan=plan)
+def checklist(spec, *, plan: bool = False, copy_needs: bool = False) -> Checklist:
+    return Checklist(checklist_items(spec), spec.n_agents, spec.idle_option, plan=plan,
+                     copy_needs=copy_needs)  # fmt: skip
 
 
 def checklist_truth(spec, bits: int) -> tuple[frozenset[str], frozenset[str]]:
@@ -72,7 +76,9 @@ def checklist_steps(check: Checklist, copies: dict[str, str] | None = None,
 
     The item, its needs and its option are the world's; each count and verdict a choice. The
     "Feasible" list is the options marked ready; with ``plan`` the trace walks them
-    (:func:`plan_steps`) and ``copies`` gets each agent's option. ``truth``
+    (:func:`plan_steps`) and ``copies`` gets each agent's option. With ``copy_needs`` a
+    need's count is a literal: the count chosen for that item on its own line above (items
+    come in topological order, so a need's line is always above). ``truth``
     (:func:`checklist_truth`) answers each choice as the labeller does."""
     have = truth[0] if truth is not None else None
 
@@ -80,16 +86,21 @@ def checklist_steps(check: Checklist, copies: dict[str, str] | None = None,
         return _choice(CHECK_COUNTS, None if have is None else CHECK_COUNTS[item in have])
 
     ready: list[str] = []
+    counts: dict[str, str] = {}  # the count chosen on each item's own line
     for i, (item, needs, option, *_) in enumerate(check.items):
         yield ("lit", ("; " if i else "") + item)
-        if (yield count(item)) == " 1":
+        counts[item] = yield count(item)
+        if counts[item] == " 1":
             yield ("lit", " done")
             continue
         if needs:
             yield ("lit", " needs")
             for n in needs:
                 yield ("lit", f" {n}")
-                yield count(n)
+                if check.copy_needs and n in counts:
+                    yield ("lit", counts[n])
+                else:
+                    yield count(n)
         ok = None if have is None else CHECK_VERDICTS[all(n in have for n in needs)]
         if (yield _choice(CHECK_VERDICTS, ok)) == " ready":
             ready.append(option)
