@@ -17,6 +17,7 @@ commander:
   model: smollm2
   adapter: finetune/adapters/smollm2-general-check
   scaffold: plan
+  scaffold_needs: copy  # a need's count repeats the model's own count of that item (docs/finetune.md)
   weights_dag: true
   weights_check: true
   reasoning_tokens: 384  # the reflection's free text; the scaffolded checklist has no budget

@@ -17,6 +17,7 @@ commander:
   model: smollm2
   adapter: finetune/adapters/smollm2-general-check
   scaffold: plan
+  scaffold_needs: copy
   weights_dag: true
   weights_check: true
   timeout_s: 120
