@@ -39,6 +39,14 @@ from dagcraft.services.monitor.recorder import info
 from dagcraft.soak import count as count_messages
 
 _UP_PID = re.compile(r"dagcraft\.launch: (\S+) is up \(pid (\d+)\)")
+_STEPS = re.compile(r"\| steps +([\d.]+)M \|")
+
+
+def _progress(text: str) -> float:
+    """The most env steps a learner progress line of ``text`` has reported so far."""
+    return max((float(m) * 1e6 for m in _STEPS.findall(text)), default=0.0)
+
+
 _RESUMED = re.compile(r"resumed at update (\d+) \(policy version \d+, (\d+) env steps\)")
 MODULE_OF = {"monitor": "dagcraft.services.monitor.service",
              "commander": "dagcraft.services.commander.service",
@@ -136,8 +144,13 @@ def work_redone(stats_file: Path, log_text: str) -> dict[str, int]:
 def chaos(minutes: float = 2.0, seed: int = 0, *, config: str = "configs/hrl_oracle.yaml",
           total_steps: int = 3_000_000, every_s: float = 15.0, router: bool = True,
           router_down_s: float = 2.0, sim_workers: int = 1, finish_timeout_s: float = 600.0,
-          log_file: str | None = None, run_dir: Path | None = None) -> dict[str, Any]:  # fmt: skip
-    """Run the schedule on a fresh stack; the figures docs/reliability.md records."""
+          log_file: str | None = None, run_dir: Path | None = None,
+          by_progress: bool = False) -> dict[str, Any]:  # fmt: skip
+    """Run the schedule on a fresh stack; the figures docs/reliability.md records. With
+    ``by_progress`` each kill waits for its share of the budget instead of its second (the
+    schedule's ``minutes`` spread over the first 80% of ``total_steps``, read from the
+    learner's progress lines): on a host fast enough to spend the budget before the last
+    second of the schedule, every kill still lands while the run goes on."""
     started = time.time()
     with tempfile.TemporaryDirectory(prefix="dagcraft-chaos-") as tmp:
         run_dir = Path(run_dir or Path(tmp) / "run")
@@ -163,8 +176,13 @@ def chaos(minutes: float = 2.0, seed: int = 0, *, config: str = "configs/hrl_ora
                     raise RuntimeError("the stack did not come up:\n" + "".join(lines)[-3000:])
                 time.sleep(0.2)
             t0 = time.monotonic()
+            span = max(minutes * 60.0, 1e-9)
             for at, names in plan:
-                while time.monotonic() - t0 < at and proc.poll() is None:
+                while proc.poll() is None and (
+                    _progress("".join(lines)) < 0.8 * total_steps * at / span
+                    if by_progress
+                    else time.monotonic() - t0 < at
+                ):
                     time.sleep(0.1)
                 if proc.poll() is not None:
                     break

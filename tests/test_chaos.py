@@ -39,8 +39,10 @@ def test_work_redone_after_restarts(tmp_path) -> None:
 
 @pytest.mark.slow
 def test_a_short_chaos_run_finishes(tmp_path) -> None:
+    """The kills wait for their share of the budget (``by_progress``), so a fast host that
+    trains 1.5M steps before the schedule's last second still gets every kill."""
     r = chaos(MINUTES, SEED, every_s=EVERY_S, total_steps=1_500_000, run_dir=tmp_path / "run",
-              log_file=str(tmp_path / "stack.log"))  # fmt: skip
+              log_file=str(tmp_path / "stack.log"), by_progress=True)  # fmt: skip
     log = (tmp_path / "stack.log").read_text()
     assert r["finished"], (r, log[-3000:])
     killed = [v for k in r["kills"] for v in k["killed"]]
