@@ -241,6 +241,12 @@ def test_the_setting_reaches_the_backend():
     cfg.commander.scaffold = True  # a YAML `true`
     with pytest.raises(ValueError, match=r"commander\.scaffold"):
         cfg.validate()
+    cfg.commander.scaffold = "plan"
+    cfg.commander.scaffold_needs = "copy"
+    assert settings_from_config(cfg).scaffold_needs == "copy"
+    cfg.commander.scaffold_needs = "yes"
+    with pytest.raises(ValueError, match=r"commander\.scaffold_needs"):
+        cfg.validate()
 
 
 @pytest.fixture(scope="module")
