@@ -42,9 +42,19 @@ _UP_PID = re.compile(r"dagcraft\.launch: (\S+) is up \(pid (\d+)\)")
 _STEPS = re.compile(r"\| steps +([\d.]+)M \|")
 
 
-def _progress(text: str) -> float:
-    """The most env steps a learner progress line of ``text`` has reported so far."""
-    return max((float(m) * 1e6 for m in _STEPS.findall(text)), default=0.0)
+class _Progress:
+    """The most env steps a learner progress line has reported so far, reading only the log
+    lines that came since the last call."""
+
+    def __init__(self, lines: list[str]):
+        self.lines, self.read, self.steps = lines, 0, 0.0
+
+    def __call__(self) -> float:
+        new = self.lines[self.read :]
+        self.read += len(new)
+        found = [float(m) * 1e6 for line in new for m in _STEPS.findall(line)]
+        self.steps = max([self.steps, *found])
+        return self.steps
 
 
 _RESUMED = re.compile(r"resumed at update (\d+) \(policy version \d+, (\d+) env steps\)")
@@ -177,9 +187,10 @@ def chaos(minutes: float = 2.0, seed: int = 0, *, config: str = "configs/hrl_ora
                 time.sleep(0.2)
             t0 = time.monotonic()
             span = max(minutes * 60.0, 1e-9)
+            progress = _Progress(lines)
             for at, names in plan:
                 while proc.poll() is None and (
-                    _progress("".join(lines)) < 0.8 * total_steps * at / span
+                    progress() < 0.8 * total_steps * at / span
                     if by_progress
                     else time.monotonic() - t0 < at
                 ):

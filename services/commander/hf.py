@@ -269,8 +269,7 @@ class ConstrainedDecoder:
             elif seg.kind in ("checklist", "wcheck", "statuses"):
                 self._flush()
                 if seg.kind == "checklist":
-                    (check,) = seg.items
-                    steps = checklist_steps(check, self._numbers)
+                    steps = checklist_steps(seg.items[0], self._numbers)
                 elif seg.kind == "wcheck":
                     steps = weights_check_steps(seg.items[0])
                 else:
