@@ -285,12 +285,22 @@ def query_cost(llm: dict, env_steps: int) -> dict[str, Any]:
     calls, hits = int(llm.get("queries", 0)), int(llm.get("cache_hits", 0))
     decisions, fallbacks = int(llm.get("decisions", 0)), int(llm.get("fallbacks", 0))
     own, agree = int(llm.get("model_decisions", 0)), int(llm.get("oracle_agree", 0))
-    return {
+    out = {
         "llm_calls_per_1m_steps": round(calls / max(env_steps, 1) * 1e6, 2),
         "llm_cache_hit_rate": round(hits / (calls + hits), 4) if calls + hits else None,
         "llm_fallback_rate": round(fallbacks / decisions, 4) if decisions else None,
         "llm_oracle_agreement": round(agree / own, 4) if own else None,
     }
+    renamed = int(llm.get("renamed_decisions", 0))
+    if renamed:  # a semantic shift ran: the same shares under the new names alone
+        r_own, r_agree = (
+            int(llm.get("renamed_model_decisions", 0)),
+            int(llm.get("renamed_oracle_agree", 0)),
+        )
+        out["llm_renamed_decisions"] = renamed
+        out["llm_renamed_fallback_rate"] = round(int(llm.get("renamed_fallbacks", 0)) / renamed, 4)
+        out["llm_renamed_oracle_agreement"] = round(r_agree / r_own, 4) if r_own else None
+    return out
 
 
 def intervention_effects(board, hist: list[dict], spec: WorldSpec, after: int = 5) -> list:
@@ -371,7 +381,8 @@ def bench_suite(cfg, worlds: list, *, max_steps: int, eval_episodes: int = 200,
                    "env_steps": r["env_steps"], "wall_s": r["wall_s"],
                    "env_steps_per_s": r["env_steps_per_s"]}  # fmt: skip
             for key in ("llm", "llm_calls_per_1m_steps", "llm_cache_hit_rate",
-                        "llm_fallback_rate", "llm_oracle_agreement", "board",
+                        "llm_fallback_rate", "llm_oracle_agreement", "llm_renamed_decisions",
+                        "llm_renamed_fallback_rate", "llm_renamed_oracle_agreement", "board",
                         "interventions"):  # fmt: skip
                 if key in r:
                     row[key] = r[key]

@@ -374,3 +374,24 @@ def test_the_model_s_own_decisions_are_scored_against_the_oracle():
     assert sources[-1] == Source.FALLBACK and Source.FALLBACK not in sources[:2]
     assert backend.counters["model_decisions"] == 2
     assert backend.counters["oracle_agree"] == 1
+    assert backend.counters["renamed_decisions"] == 0  # no alias in force yet
+
+
+def test_decisions_under_an_alias_are_also_counted_apart():
+    """After a semantic shift (an alias in force) each decision also counts in ``renamed_*``:
+    the agreement and fallbacks under the new names alone; before it, nothing does."""
+    plan = [SPEC.options[o].name for o in oracle_plan(SPEC, WOOD_STONE)]
+    client = ScriptedClient(
+        [reply(*plan), reply(*plan), "garbage", "garbage", reply("IDLE", "IDLE")]
+    )
+    backend = LLMBackend(SPEC, client, LLMSettings(cache_size=0))
+    st = state(triggers=(Trigger.SUCCESS, Trigger.SUCCESS))
+    backend.decide([st])
+    target = next(iter(SPEC.display_names))
+    backend.set_alias(target, "Zylorg")
+    for _ in range(3):  # agrees; fallback (two bad replies); own but not the oracle's
+        backend.decide([st])
+    c = backend.counters
+    assert (c["model_decisions"], c["oracle_agree"]) == (3, 2)
+    assert (c["renamed_decisions"], c["renamed_fallbacks"]) == (3, 1)
+    assert (c["renamed_model_decisions"], c["renamed_oracle_agree"]) == (2, 1)

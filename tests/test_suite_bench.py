@@ -43,6 +43,11 @@ def test_query_cost_counts_calls_per_million_steps_cache_hits_and_fallbacks():
     assert out == {"llm_calls_per_1m_steps": 10.0, "llm_cache_hit_rate": 0.75,
                    "llm_fallback_rate": 0.01, "llm_oracle_agreement": 0.5}  # fmt: skip
     assert query_cost({}, 0)["llm_cache_hit_rate"] is None
+    shifted = query_cost({**llm, "renamed_decisions": 50, "renamed_fallbacks": 5,
+                          "renamed_model_decisions": 45, "renamed_oracle_agree": 36}, 3_000_000)  # fmt: skip
+    assert shifted["llm_renamed_decisions"] == 50
+    assert shifted["llm_renamed_fallback_rate"] == 0.1
+    assert shifted["llm_renamed_oracle_agreement"] == 0.8
 
 
 def test_intervention_effects_read_the_history_around_each_intervention():

@@ -315,7 +315,8 @@ class LLMBackend(Backend):
         self.counters = dict.fromkeys(
             ("decisions", "queries", "cache_hits", "parse_failures", "repairs", "repaired",
              "fallbacks", "backend_errors", "breaker_open_skips", "weight_queries",
-             "model_decisions", "oracle_agree"), 0,
+             "model_decisions", "oracle_agree", "renamed_decisions", "renamed_fallbacks",
+             "renamed_model_decisions", "renamed_oracle_agree"), 0,
         )  # fmt: skip
         self._lock = threading.Lock()
 
@@ -327,10 +328,21 @@ class LLMBackend(Backend):
     def _scored(self, st: State, dec: Decision | None) -> Decision | None:
         """Count a decision the model's own reply made (not a fallback) and whether it equals
         the oracle's plan for the state (the label of the fine-tuning data): the in-loop
-        counterpart of ``finetune eval``'s exact match."""
-        if dec is not None and dec.source != Source.FALLBACK:
-            self.counters["model_decisions"] += 1
-            self.counters["oracle_agree"] += tuple(dec.options) == oracle_plan(self.spec, st.bits)
+        counterpart of ``finetune eval``'s exact match. While an alias is in force (a
+        semantic shift, 7.4.3) the same counts go to ``renamed_*`` as well, so a run can say
+        whether the model kept deciding right under the new names."""
+        if dec is None:
+            return dec
+        renamed = self.display_names != self.spec.display_names
+        own = dec.source != Source.FALLBACK
+        agree = own and tuple(dec.options) == oracle_plan(self.spec, st.bits)
+        self.counters["model_decisions"] += own
+        self.counters["oracle_agree"] += agree
+        if renamed:
+            self.counters["renamed_decisions"] += 1
+            self.counters["renamed_fallbacks"] += not own
+            self.counters["renamed_model_decisions"] += own
+            self.counters["renamed_oracle_agree"] += agree
         return dec
 
     def peek(self, st: State) -> Decision | None:
