@@ -310,6 +310,11 @@ class CommanderConfig:
     hf scaffold writes it with the world's names and the model's flags. For an adapter trained
     on such replies (its ``dataset_weights_check``); the report's answer format is unchanged
     (the parser ignores the extra key). Off: the thesis's reply (reasoning, then the logits)."""
+    weights_check_status: bool = False
+    """With ``weights_check``: each target's status and logit follow its facts in the
+    checklist (with whether the report locks it), so each verdict is read off the facts just
+    written; the reasoning line then repeats them (under ``scaffold`` as literals: the model
+    chooses each verdict once). For an adapter trained so (``dataset_weights_check_status``)."""
     cache_size: int = 4096
     """LRU cache entries (canonical prompt -> validated reply); 0 disables the cache."""
     cache_path: str | None = None
@@ -402,6 +407,8 @@ class TrainConfig:
              f"must be 'off', 'named' or 'plan', got {self.commander.scaffold!r}"),
             (self.commander.scaffold_needs in ("choose", "copy"), "commander.scaffold_needs",
              f"must be 'choose' or 'copy', got {self.commander.scaffold_needs!r}"),
+            (self.commander.weights_check or not self.commander.weights_check_status,
+             "commander.weights_check_status", "needs commander.weights_check: true"),
             (self.commander.json_mode in ("schema", "object", "none"), "commander.json_mode",
              "must be 'schema', 'object' or 'none'"),
             (self.commander.scripted_policy in ("hierarchy", "frontier"),

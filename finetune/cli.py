@@ -53,6 +53,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     w.add_argument("--weights-check", action="store_true",
                    help="weights replies start with the facts checklist (the commander's "
                         "weights_check: true)")  # fmt: skip
+    w.add_argument("--weights-check-status", action="store_true",
+                   help="with --weights-check: each target's verdict follows its facts (the "
+                        "commander's weights_check_status: true)")  # fmt: skip
 
     q = fsub.add_parser("train", help="LoRA/QLoRA SFT with TRL from a preset YAML")
     q.add_argument("--config", required=True,
@@ -179,7 +182,7 @@ def _world_dataset(args: argparse.Namespace) -> int:
         thesis=args.thesis, states_per_world=args.states_per_world,
         kinds=[k.strip() for k in args.kinds.split(",") if k.strip()], seed=args.seed,
         dag_check=args.dag_check, weights_dag=args.weights_prompt == "dag",
-        weights_check=args.weights_check,
+        weights_check=args.weights_check, weights_check_status=args.weights_check_status,
     )  # fmt: skip
     try:
         report = make_world_dataset(args.out, cfg)

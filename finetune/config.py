@@ -63,6 +63,9 @@ class FinetuneConfig:
     dataset_weights_check: bool = False
     """Across worlds: weights replies start with the facts checklist (the commander's
     ``weights_check``, which must match at run time)."""
+    dataset_weights_check_status: bool = False
+    """Across worlds: that checklist gives each target's verdict after its facts (the
+    commander's ``weights_check_status``, which must match at run time)."""
     output_dir: str | None = None
     """Where the adapter, logs and TensorBoard events go; null: runs/finetune/<name>."""
 
@@ -166,6 +169,7 @@ class FinetuneConfig:
             kinds=list(self.dataset_kinds), seed=self.dataset_seed,
             dag_check=self.dataset_dag_check, weights_dag=self.dataset_weights_dag,
             weights_check=self.dataset_weights_check,
+            weights_check_status=self.dataset_weights_check_status,
         )  # fmt: skip
 
     @property

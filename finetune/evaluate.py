@@ -177,13 +177,14 @@ class _Scorer:
         return self.decoder.render(messages[:-1], segs)
 
     def constrained_weights(self, messages: list[dict], scaffold: bool = False,
-                            check: bool = False) -> str:  # fmt: skip
+                            check: bool = False, status: bool = False) -> str:  # fmt: skip
         """A weights reply as the hf backend decodes it (``llm.weights_format``; ``check``:
-        the facts checklist first, ``commander.weights_check``)."""
+        the facts checklist first, ``commander.weights_check``; ``status``: its verdicts
+        form, ``commander.weights_check_status``)."""
         from dagcraft.services.commander.llm import constrained_segments, weights_format
 
         fmt = weights_format(messages[-2]["content"], scaffold=scaffold,
-                             spec=self.spec if check else None)  # fmt: skip
+                             spec=self.spec if check else None, status=status)  # fmt: skip
         return self.decoder.render(messages[:-1], constrained_segments(fmt, self.text_tokens))
 
 
@@ -389,7 +390,8 @@ def score_model(model, tok, spec: WorldSpec | None, records: Sequence[dict], tra
                 text = scorer.greedy(msgs, limit)
             elif weights:  # constrained and feasible alike: numbers have no DAG choice
                 text = scorer.constrained_weights(msgs, scaffold=mode == "scaffold",
-                                                  check=bool(meta.get("check")))  # fmt: skip
+                                                  check=bool(meta.get("check")),
+                                                  status=bool(meta.get("check_status")))  # fmt: skip
             else:  # constrained/scaffold (any option name) or feasible (the DAG's options)
                 bits = meta["bits"] if mode == "feasible" else None
                 style = scaffold_style if mode == "scaffold" else "off"
@@ -419,7 +421,8 @@ def scripted_reply(spec: WorldSpec, messages: list[dict], meta: Mapping) -> str:
 
     prompt = messages[-2]["content"]
     if kind_of(meta) == "weights":
-        return FrontierWeights(spec, check=bool(meta.get("check"))).ask_weights(prompt)[0]
+        return FrontierWeights(spec, check=bool(meta.get("check")),
+                               status=bool(meta.get("check_status"))).ask_weights(prompt)[0]  # fmt: skip
     line = next(x for x in prompt.splitlines() if x.startswith("Inventory: "))
     inv = json.loads(line[len("Inventory: ") :])
     bits = spec.bits(k for k, v in inv.items() if v)
@@ -514,7 +517,7 @@ def sample_per_world(records: Sequence[dict], n: int, seed: int = 0) -> list[dic
 
 def world_records(directory: str | Path, *, seed: int = 0, states_per_world: int = 32,
                   weights_dag: bool = True, weights_check: bool = False,
-                  dag_check: str = "named") -> tuple[list[dict], dict[str, WorldSpec]]:  # fmt: skip
+                  weights_check_status: bool = False, dag_check: str = "named") -> tuple[list[dict], dict[str, WorldSpec]]:  # fmt: skip
     """The examples of every world file in ``directory`` (both kinds, drawn as the dataset
     draws a world's; ``weights_dag``: as ``WorldsConfig.weights_dag``), and the specs by
     name. Any valid world file works."""
@@ -522,7 +525,8 @@ def world_records(directory: str | Path, *, seed: int = 0, states_per_world: int
     from dagcraft.finetune.multiworld import world_examples as examples_of
 
     cfg = WorldsConfig(seed=seed, states_per_world=states_per_world, weights_dag=weights_dag,
-                       weights_check=weights_check, dag_check=dag_check)  # fmt: skip
+                       weights_check=weights_check, weights_check_status=weights_check_status,
+                       dag_check=dag_check)  # fmt: skip
     records: list[dict] = []
     specs: dict[str, WorldSpec] = {}
     files = sorted(Path(directory).glob("*.yaml"))
@@ -577,6 +581,7 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
         records, specs = world_records(
             worlds, seed=seed, weights_dag=weights_dag, dag_check=style,
             weights_check=bool(cfg.get("dataset_weights_check", False)),
+            weights_check_status=bool(cfg.get("dataset_weights_check_status", False)),
         )  # fmt: skip
         data_dir = None
     else:

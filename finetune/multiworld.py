@@ -116,6 +116,9 @@ class WorldsConfig:
     weights_check: bool = False
     """A weights reply starts with the facts checklist (``commander.weights_check``,
     ``mixing.policy.weights_check_text``)."""
+    weights_check_status: bool = False
+    """... in the form with each target's verdict after its facts
+    (``commander.weights_check_status``)."""
 
     def validate(self) -> None:
         checks = [
@@ -132,6 +135,11 @@ class WorldsConfig:
             (0.0 <= self.reflection_p <= 1.0, "reflection_p", "must be in [0, 1]"),
             (self.dag_check in DAG_CHECKS, "dag_check", f"must be one of {', '.join(DAG_CHECKS)}"),
             (self.train_copies >= 1, "train_copies", "must be >= 1"),
+            (
+                self.weights_check or not self.weights_check_status,
+                "weights_check_status",
+                "needs weights_check",
+            ),
             (
                 self.generate > 0 or self.worlds is not None or self.thesis == "train",
                 "generate",
@@ -473,10 +481,10 @@ def applied_weights(spec: WorldSpec, logits: Sequence[float], allowed: Sequence[
 
 def draw_weights(spec: WorldSpec, bits: int, phase: int, rng: random.Random,
                  mix: MixingConfig | None = None, *, dag: bool = True,
-                 check: bool = False) -> dict:  # fmt: skip
+                 check: bool = False, status: bool = False) -> dict:  # fmt: skip
     """One weights conversation (the situation report, after the DAG's system turn when
-    ``dag``, and the policy's reply, with the facts checklist first when ``check``) with its
-    meta."""
+    ``dag``, and the policy's reply, with the facts checklist first when ``check``; its
+    verdicts form with ``status``) with its meta."""
     mix = mix or MixingConfig()
     k = mix.budget_for(spec)
     completion = completion_profile(spec, bits, rng)
@@ -492,7 +500,7 @@ def draw_weights(spec: WorldSpec, bits: int, phase: int, rng: random.Random,
         memory_size=mix.memory_size, logit_clip=mix.logit_clip,
     )  # fmt: skip
     view = view_from_completion(spec, completion, mix.guardrail_threshold)
-    reply = weights_reply(spec, view, check=check)
+    reply = weights_reply(spec, view, check=check, status=check and status)
     logits, _ = frontier_logits(spec, view)
     mastered_bits = spec.bits(
         spec.subtask_by_name[s].produces for s in mastered_subtasks(spec, bits)
@@ -507,7 +515,7 @@ def draw_weights(spec: WorldSpec, bits: int, phase: int, rng: random.Random,
             "weights": [round(float(x), 6) for x in applied_weights(spec, logits, allowed, mix)],
             "trigger": trigger.stage if trigger is not None else "periodic",
             "memory": len(memory), "reflection_prompt": False, "prior": False, "soa": False,
-            "check": check,
+            "check": check, "check_status": check and status,
         },
     }  # fmt: skip
 
@@ -534,7 +542,7 @@ def world_examples(world: World, cfg: WorldsConfig) -> list[dict]:
     if "weights" in cfg.kinds:
         for bits, phase in states:
             rec = draw_weights(spec, bits, phase, rng, dag=cfg.weights_dag,
-                               check=cfg.weights_check)  # fmt: skip
+                               check=cfg.weights_check, status=cfg.weights_check_status)  # fmt: skip
             rec["meta"] = {**common, **rec["meta"]}
             out.append(rec)
     return out

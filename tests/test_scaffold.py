@@ -295,6 +295,9 @@ def test_scaffold_decoding_feeds_exactly_the_training_texts_tokens():
                 if r["meta"]["kind"] == "options"]  # fmt: skip
     records += [(r, "check") for r in world_examples(world, WorldsConfig(states_per_world=6, weights_check=True))
                 if r["meta"]["kind"] == "weights"]  # fmt: skip
+    status_cfg = WorldsConfig(states_per_world=6, weights_check=True, weights_check_status=True)
+    records += [(r, "check-status") for r in world_examples(world, status_cfg)
+                if r["meta"]["kind"] == "weights"]  # fmt: skip
     assert {r["meta"]["kind"] for r, _ in records} == {"options", "weights"}
 
     class Cache:
@@ -322,7 +325,8 @@ def test_scaffold_decoding_feeds_exactly_the_training_texts_tokens():
                                     scaffold=style.split("-")[0], copy_needs=style.endswith("-copy"))  # fmt: skip
         else:
             fmt = weights_format(msgs[-2]["content"], scaffold=True,
-                                 spec=spec if style == "check" else None)  # fmt: skip
+                                 spec=spec if style.startswith("check") else None,
+                                 status=style == "check-status")  # fmt: skip
         lm = TeacherLM(full)
         dec = hf.ConstrainedDecoder(lm, tok)
         text = dec.render(msgs[:-1], constrained_segments(fmt, 160))
@@ -442,6 +446,98 @@ def test_the_weights_checklist_holds_the_facts_the_statuses_are_read_from(spec):
         assert drive(scaffolds.weights_check_steps(check), follow(label)) == label
 
 
+def _read_verdicts(check_text: str, spec) -> list[tuple[str, str, int]]:
+    """(the status a target's facts give, the status written after them, its logit) per
+    target, each read from that target's own part of a verdicts-form checklist alone."""
+    part2 = check_text.split(". w_", 1)[1] if check_text.startswith("Toward") else check_text
+    out = []
+    for body in ("w_" + part2).rstrip(".").split("; w_"):
+        facts, verdict = body.split(": ", 1)[1].split(" -> ")
+        status, logit = verdict.split()
+        if facts == "none":
+            derived = "trap"
+        elif facts == "locked 1":
+            derived = "locked"
+        else:
+            head, *listed = facts.split(", ")
+            assert head == "locked 0"
+            todo = [f.split() for f in listed if f.split()[1] == "0"]
+            derived = ("mastered" if not todo
+                       else "ready" if any("0" not in f[4::2] for f in todo) else "opening")  # fmt: skip
+        out.append((derived, status, int(logit)))
+    return out
+
+
+@pytest.mark.parametrize("spec", [THESIS, _generated(), _generated(traps=2)],
+                         ids=["thesis", "generated", "traps"])  # fmt: skip
+def test_the_verdicts_form_writes_each_status_after_the_facts_it_follows_from(spec):
+    """``weights_check_status``: in the label each target's status is the one its own facts
+    (locked or not, its goal subtasks' flags) give, its logit the status's, and they are
+    the frontier policy's; the reasoning line repeats them. Led by the label's choices the
+    scaffold writes the label, and the statuses line after it makes no choice of its own."""
+    from dagcraft.services.commander.mixing.policy import (
+        LOGITS,
+        statuses,
+        weights_check_text,
+        weights_reply,
+    )
+
+    keys = [weight_key(t.display) for t in spec.targets]
+    seen, unlocked = set(), 0
+    for view in _views(spec):
+        label = weights_check_text(spec, view, status=True)
+        verdicts = _read_verdicts(label, spec)
+        assert [d for d, _, _ in verdicts] == [w for _, w, _ in verdicts] == statuses(spec, view)
+        assert all(LOGITS[w] == lg for _, w, lg in verdicts)
+        seen |= {w for _, w, _ in verdicts}
+        reply = json.loads(weights_reply(spec, view, check=True, status=True))
+        assert reply["dag_check"] == label
+        assert reply["reasoning"] == "; ".join(f"{k} {w} {lg}" for k, (_, w, lg)
+                                               in zip(keys, verdicts, strict=True)) + "."  # fmt: skip
+        if not view.locked:  # then its facts are the facts form's, verdicts and flags aside
+            bare = re.sub(r" -> \w+ -?\d", "", label).replace(" locked 0,", "")
+            assert bare == weights_check_text(spec, view)
+            unlocked += 1
+        chosen: dict = {}
+        check = scaffolds.weights_check(spec, keys, status=True)
+        assert drive(scaffolds.weights_check_steps(check, chosen=chosen), follow(label)) == label
+        numbers: dict = {}
+        line = drive(
+            scaffolds.statuses_steps(keys, numbers, chosen), lambda *_: pytest.fail("chose")
+        )
+        assert line == reply["reasoning"]
+        assert {k: int(v) for k, v in numbers.items()} == {k: reply[k] for k in keys}
+    assert {"ready", "mastered"} <= seen and unlocked
+
+
+def test_a_wrong_verdict_of_the_model_is_what_its_reasoning_and_logits_repeat():
+    """Under the scaffold the model chooses each verdict once, in the checklist: a model
+    that always picks the first choice writes ``trap -3`` everywhere, and the reasoning line
+    and the numbers are that, not the policy's."""
+    spec = _generated(traps=2)
+    keys = [weight_key(t.display) for t in spec.targets]
+    chosen: dict = {}
+    check = scaffolds.weights_check(spec, keys, status=True)
+    text = drive(scaffolds.weights_check_steps(check, chosen=chosen), lambda _, c: c[0])
+    assert text.count("-> trap -3") == len(keys)
+    numbers: dict = {}
+    line = scaffolds.drive_steps(scaffolds.statuses_steps(keys, numbers, chosen))[0]
+    assert line == "; ".join(f"{k} trap -3" for k in keys) + "."
+    assert set(numbers.values()) == {"-3"}
+
+
+def test_the_verdicts_form_needs_the_checklist():
+    cfg = TrainConfig()
+    cfg.commander.weights_check_status = True
+    with pytest.raises(ValueError, match="weights_check_status"):
+        cfg.validate()
+    cfg.commander.weights_check = True
+    cfg.validate()
+    assert settings_from_config(cfg).weights_check_status is True
+    with pytest.raises(ValueError, match="weights_check_status"):
+        WorldsConfig(generate=1, weights_check_status=True).validate()
+
+
 def test_the_weights_checklist_lists_what_the_models_own_goal_pass_kept():
     """A model that says nothing leads to the goal gets every target's subtasks left out
     but the goal's: the second part follows its own first part, right or wrong."""
@@ -493,3 +589,22 @@ def test_the_weights_dataset_with_the_checklist_parses_and_says_so():
         assert list(json.loads(reply))[:2] == ["dag_check", "reasoning"]
         parsed = parse_weights_reply(reply, spec)
         assert parsed.missing == [] and list(parsed.logits) == r["meta"]["label"]
+
+
+def test_the_verdicts_dataset_says_so_and_the_scripted_mode_answers_in_it():
+    """``weights_check_status`` data: meta ``check_status``; the frontier backend with
+    ``status`` answers each report with the record's reply (what the eval's scripted mode
+    scores)."""
+    from dagcraft.services.commander.mixing.policy import FrontierWeights
+
+    spec = _generated(traps=2)
+    world = World(spec, "train", 7, "train", "generated")
+    cfg = WorldsConfig(states_per_world=4, weights_check=True, weights_check_status=True)
+    recs = [r for r in world_examples(world, cfg) if r["meta"]["kind"] == "weights"]
+    assert recs and all(r["meta"]["check_status"] for r in recs)
+    backend = FrontierWeights(spec, check=True, status=True)
+    for r in recs:
+        reply = r["messages"][-1]["content"]
+        assert " -> " in json.loads(reply)["dag_check"].split(". w_", 1)[1]
+        assert backend.ask_weights(r["messages"][-2]["content"])[0] == reply
+        assert list(parse_weights_reply(reply, spec).logits) == r["meta"]["label"]

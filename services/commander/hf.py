@@ -219,6 +219,7 @@ class ConstrainedDecoder:
         self._carry = ""  # characters of the coming literals already fed (by a closing token)
         self._tail = ""  # literal text held back to be tokenized with the next literal
         self._numbers: dict[str, str] = {}  # the logits a statuses scaffold wrote, by key
+        self._verdicts: dict[str, tuple[str, str]] = {}  # a weights checklist's, by key
         self._past = None  # the KV cache of the tokens in self._fed
         self._fed: list[int] = []
         self._pending: list[int] = []
@@ -252,7 +253,7 @@ class ConstrainedDecoder:
         self.prefix_reused += keep
         self._pending = ids[keep:]
         text = ""
-        self._carry, self._tail, self._numbers = "", "", {}
+        self._carry, self._tail, self._numbers, self._verdicts = "", "", {}, {}
         for i, seg in enumerate(segments):
             if seg.kind == "literal":
                 piece = seg.value
@@ -271,9 +272,9 @@ class ConstrainedDecoder:
                 if seg.kind == "checklist":
                     steps = checklist_steps(seg.items[0], self._numbers)
                 elif seg.kind == "wcheck":
-                    steps = weights_check_steps(seg.items[0])
-                else:
-                    steps = statuses_steps(seg.items, self._numbers)
+                    steps = weights_check_steps(seg.items[0], chosen=self._verdicts)
+                else:  # after a checklist with verdicts the line repeats them
+                    steps = statuses_steps(seg.items, self._numbers, self._verdicts or None)
                 piece = self._scaffold(steps)
             elif seg.kind == "text":
                 self._flush()

@@ -161,6 +161,7 @@ class LLMSettings:
     scaffold: str = "off"  # hf: "named" | "plan": the reasoning as the data's checklists
     weights_dag: bool = True  # a weight query's chat starts with the DAG's system turn
     weights_check: bool = False  # a weights reply starts with the facts checklist (dag_check)
+    weights_check_status: bool = False  # ... with each target's verdict after its facts
     scaffold_needs: str = "choose"  # "copy": a need's count repeats the item's own line
     timeout_s: float = 30.0
     cache_size: int = 4096
@@ -520,7 +521,8 @@ class LLMBackend(Backend):
                 raise BackendError("the backend's circuit breaker is open")
             try:
                 fmt = weights_format(prompt, scaffold=self.s.scaffold != "off",
-                                     spec=self.spec if self.s.weights_check else None)  # fmt: skip
+                                     spec=self.spec if self.s.weights_check else None,
+                                     status=self.s.weights_check_status)  # fmt: skip
             except ValueError as exc:  # a report that does not list this world's targets
                 rec.error = f"bad report: {exc}"
                 self._record(rec)
@@ -756,14 +758,16 @@ def make_client(kind: str, s: CommanderConfig) -> ChatClient:
 _WEIGHT_KEY = re.compile(r'^\s*"(w_[^"]+)":\s*<float', re.M)
 
 
-def weights_format(prompt: str, *, scaffold: bool = False,
-                   spec: WorldSpec | None = None) -> ReplyFormat:  # fmt: skip
+def weights_format(prompt: str, *, scaffold: bool = False, spec: WorldSpec | None = None,
+                   status: bool = False) -> ReplyFormat:  # fmt: skip
     """The weights reply of a situation report: a reasoning string, then one number per
     ``w_<display>`` key the report lists (read from the report itself, so aliases apply). With
     ``scaffold`` the reasoning is ``key status logit; ...`` per key (hf: keys fixed, statuses
     and logits chosen) and each number field is the logit its line chose. With ``spec``
     (``commander.weights_check``) a ``dag_check`` comes first: the facts the statuses are
-    read from (``scaffolds.weights_check_steps``; free text without ``scaffold``)."""
+    read from (``scaffolds.weights_check_steps``; free text without ``scaffold``); with
+    ``status`` (``commander.weights_check_status``) each target's verdict follows its facts
+    there, and the reasoning line repeats them."""
     keys = tuple(_WEIGHT_KEY.findall(prompt))
     reasoning = ("reasoning", STATUSES, keys) if scaffold else ("reasoning", TEXT, ())
     fields = [reasoning, *((k, NUMBER, ()) for k in keys)]
@@ -771,7 +775,7 @@ def weights_format(prompt: str, *, scaffold: bool = False,
         if len(keys) != len(spec.targets):
             raise ValueError(f"the report names {len(keys)} weights, the world has "
                              f"{len(spec.targets)} targets")  # fmt: skip
-        check = ("dag_check", WCHECK, (weights_check(spec, keys),)) if scaffold else (
+        check = ("dag_check", WCHECK, (weights_check(spec, keys, status=status),)) if scaffold else (
             "dag_check", TEXT, ())  # fmt: skip
         fields.insert(0, check)
     return ReplyFormat(tuple(fields))
@@ -792,7 +796,8 @@ def settings_from_config(cfg) -> LLMSettings:
     return LLMSettings(
         reflection=cfg.hrl.reflection, stale_steps=cfg.hrl.stale_steps, fallback=c.fallback,
         repair=c.repair, constrain=c.constrain, scaffold=c.scaffold, weights_dag=c.weights_dag,
-        weights_check=c.weights_check, scaffold_needs=c.scaffold_needs,
+        weights_check=c.weights_check, weights_check_status=c.weights_check_status,
+        scaffold_needs=c.scaffold_needs,
         timeout_s=c.timeout_s,
         cache_size=c.cache_size,
         cache_path=c.cache_path, cache_invalid=c.cache_invalid, breaker_failures=c.breaker_failures,

@@ -189,13 +189,21 @@ def drive_steps(steps, choose=None) -> tuple[str, str]:
     return text + lit, lit
 
 
-def statuses_steps(keys: Sequence[str], numbers: dict[str, str]):
+def statuses_steps(keys: Sequence[str], numbers: dict[str, str],
+                   copies: dict[str, tuple[str, str]] | None = None):  # fmt: skip
     """The Mixing Board's weights reasoning (``key status logit; ...``) as scaffold steps;
-    each key's chosen logit is put in ``numbers`` for the ``copy`` segment of its field."""
+    each key's chosen logit is put in ``numbers`` for the ``copy`` segment of its field.
+    ``copies`` (key -> (status, logit), what a weights checklist with statuses chose) makes
+    each status and logit a literal: the line repeats the checklist's verdicts."""
     for i, key in enumerate(keys):
         yield ("lit", ("; " if i else "") + key)
-        yield ("choice", WEIGHT_STATUSES)
-        numbers[key] = (yield ("choice", WEIGHT_LOGITS)).strip()
+        if copies is not None and key in copies:
+            status, logit = copies[key]
+            yield ("lit", status + logit)
+        else:
+            yield ("choice", WEIGHT_STATUSES)
+            logit = yield ("choice", WEIGHT_LOGITS)
+        numbers[key] = logit.strip()
     yield ("lit", ".")
 
 
@@ -214,11 +222,16 @@ class WeightsCheck:
     goal: tuple[str, ...]
     back: tuple[tuple[str, tuple[str, ...]], ...]
     targets: tuple[tuple[str, tuple[tuple[str, tuple[str, ...]], ...]], ...]
+    status: bool = False
+    """Each target's status and logit come right after its facts (and whether the report
+    locks it), so each verdict is read off the facts just written; the reasoning line then
+    repeats them (``commander.weights_check_status``)."""
 
 
-def weights_check(spec, keys: Sequence[str]) -> WeightsCheck:
+def weights_check(spec, keys: Sequence[str], *, status: bool = False) -> WeightsCheck:
     """The checklist of ``spec`` (a ``WorldSpec``) with its targets' weight ``keys`` (in
-    ``spec.targets`` order, as the report names them: aliases apply)."""
+    ``spec.targets`` order, as the report names them: aliases apply); ``status``: the form
+    with each target's verdict after its facts."""
     goal = tuple(spec.goal_subtasks)
     users = {s.name: [] for s in spec.subtasks}
     for s in spec.subtasks:
@@ -230,10 +243,11 @@ def weights_check(spec, keys: Sequence[str]) -> WeightsCheck:
         (key, tuple((n, needs[n]) for n in t.subtasks))
         for key, t in zip(keys, spec.targets, strict=True)
     )
-    return WeightsCheck(goal, back if goal else (), targets)
+    return WeightsCheck(goal, back if goal else (), targets, status)
 
 
-def weights_check_steps(check: WeightsCheck, truth: tuple | None = None):
+def weights_check_steps(check: WeightsCheck, truth: tuple | None = None,
+                        chosen: dict[str, tuple[str, str]] | None = None):  # fmt: skip
     """The weights reply's ``dag_check`` as scaffold steps: what the statuses of the reasoning
     that follows are read from (``mixing.policy``'s table), one fact at a time.
 
@@ -247,9 +261,17 @@ def weights_check_steps(check: WeightsCheck, truth: tuple | None = None):
        it needs is mastered: ``w_forge: pickaxe 0 needs wood 1 stone 0, sword 1; w_pond:
        none``.
 
-    ``truth`` = (the goal-relevant subtasks, the mastered ones) gives each choice the
-    labeller's answer (``drive_steps(steps)`` then writes the label)."""
-    relevant, mastered = truth if truth is not None else (frozenset(), frozenset())
+    With ``check.status`` each target's part ends with its verdict: ``w_forge: locked 0,
+    pickaxe 0 needs wood 1 stone 0 -> opening 1; w_mine: locked 1 -> locked 0; w_pond: none
+    -> trap -3``. A target with a subtask toward the goal first says whether the report locks
+    it (a locked one lists nothing more); then ``-> status logit``, both chosen, and put in
+    ``chosen`` (key -> (status, logit)) for the reasoning line to repeat.
+
+    ``truth`` = (the goal-relevant subtasks, the mastered ones[, the locked keys, each key's
+    (status, logit)]) gives each choice the labeller's answer (``drive_steps(steps)`` then writes
+    the label)."""
+    relevant, mastered = truth[:2] if truth is not None else (frozenset(), frozenset())
+    locked, verdicts = truth[2:4] if truth is not None and check.status else (frozenset(), {})
 
     def ask(yes: bool):
         return _choice(FLAGS, None if truth is None else FLAGS[int(yes)])
@@ -273,11 +295,22 @@ def weights_check_steps(check: WeightsCheck, truth: tuple | None = None):
         listed = [(s, needs) for s, needs in subs if s in useful]
         if not listed:
             yield ("lit", " none")
+        elif check.status:
+            yield ("lit", " locked")
+            if (yield ask(key in locked)) == " 1":
+                listed = []
         for i, (s, needs) in enumerate(listed):
-            yield ("lit", f"{',' if i else ''} {s}")
+            yield ("lit", f"{',' if i or check.status else ''} {s}")
             if (yield ask(s in mastered)) == " 0" and needs:
                 yield ("lit", " needs")
                 for r in needs:
                     yield ("lit", f" {r}")
                     yield ask(r in mastered)
+        if check.status:
+            yield ("lit", " ->")
+            verdict = verdicts.get(key)  # the labeller's (status, logit)
+            status = yield _choice(WEIGHT_STATUSES, None if verdict is None else f" {verdict[0]}")
+            logit = yield _choice(WEIGHT_LOGITS, None if verdict is None else f" {verdict[1]}")
+            if chosen is not None:
+                chosen[key] = (status, logit)
     yield ("lit", ".")

@@ -149,28 +149,36 @@ def frontier_logits(
 
 
 def weights_check_text(
-    spec: WorldSpec, view: TargetView, display_names: Mapping[str, str] | None = None
-) -> str:
+    spec: WorldSpec, view: TargetView, display_names: Mapping[str, str] | None = None,
+    *, status: bool = False,
+) -> str:  # fmt: skip
     """The facts checklist of a weights reply (``commander.weights_check``): the scaffold's
     steps (``scaffolds.weights_check_steps``) answered with the truth (the spec's
-    goal-relevant subtasks, the view's mastered ones), so label and scaffold are one form."""
+    goal-relevant subtasks, the view's mastered ones; with ``status`` also the locked targets
+    and each target's status and logit after its facts), so label and scaffold are one form."""
     names = {**spec.display_names, **(display_names or {})}
-    check = weights_check(spec, [weight_key(names[t.name]) for t in spec.targets])
-    return drive_steps(weights_check_steps(check, truth=(spec.goal_relevant, view.mastered)))[0]
+    keys = [weight_key(names[t.name]) for t in spec.targets]
+    check = weights_check(spec, keys, status=status)
+    locked = frozenset(k for k, t in zip(keys, spec.targets, strict=True) if t.index in view.locked)
+    verdicts = {k: (s, LOGITS[s]) for k, s in zip(keys, statuses(spec, view), strict=True)}
+    truth = (spec.goal_relevant, view.mastered, locked, verdicts)
+    return drive_steps(weights_check_steps(check, truth=truth))[0]
 
 
 def weights_reply(
     spec: WorldSpec, view: TargetView, display_names: Mapping[str, str] | None = None,
-    *, check: bool = False,
+    *, check: bool = False, status: bool = False,
 ) -> str:  # fmt: skip
     """The policy's JSON reply (reasoning first, then one integer logit per ``w_<display>`` key
     in target order: the order the hf backend's constrained format writes); with ``check`` the
-    facts checklist (:func:`weights_check_text`) comes first, as ``dag_check``."""
+    facts checklist (:func:`weights_check_text`, with ``status`` its verdicts form) comes
+    first, as ``dag_check``."""
     names = {**spec.display_names, **(display_names or {})}
     logits, reasoning = frontier_logits(spec, view, display_names)
     out: dict[str, object] = {"reasoning": reasoning}
     if check:
-        out = {"dag_check": weights_check_text(spec, view, display_names), **out}
+        text = weights_check_text(spec, view, display_names, status=status)
+        out = {"dag_check": text, **out}
     for t in spec.targets:
         out[weight_key(names[t.name])] = int(logits[t.index])
     return json.dumps(out)
@@ -179,13 +187,14 @@ def weights_reply(
 class FrontierWeights(ScriptedWeights):
     """The frontier policy as a commander backend: it reads each situation report (what an
     LLM is shown) and answers the policy's reply, through the same parsing as an LLM's;
-    with ``check`` the reply starts with the facts checklist (the ``weights_check`` data)."""
+    with ``check`` the reply starts with the facts checklist (the ``weights_check`` data;
+    ``status``: its verdicts form, ``weights_check_status``)."""
 
     name = "scripted-frontier"
 
-    def __init__(self, spec: WorldSpec, *, check: bool = False):
+    def __init__(self, spec: WorldSpec, *, check: bool = False, status: bool = False):
         super().__init__(spec)
-        self.check = check
+        self.check, self.status = check, status
 
     def scripted_logits(self) -> tuple[np.ndarray, str]:
         """The policy before any progress (nothing mastered, the guardrail's locks)."""
@@ -194,6 +203,7 @@ class FrontierWeights(ScriptedWeights):
     def ask_weights(self, prompt: str) -> tuple[str, bool]:
         self.calls += 1
         view = view_from_report(prompt, self.spec, self.display_names)
-        text = weights_reply(self.spec, view, self.display_names, check=self.check)
+        text = weights_reply(self.spec, view, self.display_names, check=self.check,
+                             status=self.status)  # fmt: skip
         self._records.append(QueryRecord("weights", self.name, prompt=prompt, raw_reply=text))
         return text, False
