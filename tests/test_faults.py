@@ -112,7 +112,11 @@ def test_each_service_killed_in_turn_comes_back(tmp_path: Path) -> None:
                     resumed = int(re.search(r"resumed at update (\d+)", text()).group(1))
                     assert wait_for(lambda k=n_kill: len(stats) > k + 2, 60.0, 0.1)
                     after = [s.policy_version for s in stats[n_kill:]]
-                    assert after == sorted(after) and after[0] == resumed + 1, (resumed, after)
+                    # a stat the old learner sent just before the kill can arrive after
+                    # n_kill was read (seen on a loaded host): it is at most the checkpoint's
+                    new = [v for v in after if v > resumed]
+                    assert after == sorted(after) and new[0] == resumed + 1, (resumed, after)
+                    assert len(after) - len(new) <= 1, (resumed, after)
             assert proc.poll() is None  # the run is still going
     finally:
         reap(proc, run_dir, grace_s=30)
