@@ -194,6 +194,12 @@ class PPOConfig:
     """torch.compile each minibatch's loss, forward and backward (TorchInductor: needs a C++
     compiler at run time, which the images lack; the first update pays the compile). Off by
     default; what it buys is measured in docs/benchmarks.md (issue 21)."""
+    fused: bool = False
+    """Run the actor's and the critic's minibatch forward and backward as one fused MLP each
+    (dagcraft/nets.py ``fused_mlp``: oneDNN's matmul + bias + activation in one call per hidden
+    layer, the backward written out). The same function; with bf16 on it rounds differently
+    from autocast (gradients within ~1%), so a run is not bit for bit the unfused run. Needs a
+    torch with MKLDNN (every x86 CPU wheel). Measured in docs/benchmarks.md (issue 21)."""
 
 
 @dataclass

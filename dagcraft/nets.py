@@ -109,3 +109,86 @@ def check_state_dict(
     missing = set(reference) - set(state)
     if missing:
         raise ValueError(f"policy: missing tensors {sorted(missing)}")
+
+
+# ---- the fused MLP (``ppo.fused``, issue 21) -------------------------------------------------
+#: the hidden activations oneDNN can apply inside its matmul (a post-op); 'tanh' is tanh itself
+_POST_OPS = {"tanh": "tanh", "tanh_torch": "tanh", "relu": "relu"}
+
+
+def fused_available() -> bool:
+    """Whether this torch has oneDNN's linear with a pointwise epilogue (CPU builds with MKLDNN)."""
+    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+
+
+class _FusedMLP(torch.autograd.Function):
+    """Linear, act, Linear, act, ..., Linear in one node: each hidden layer is one oneDNN call
+    (matmul + bias + activation), the backward is written out (act' from the saved outputs, two
+    matmuls a layer). Computes in ``dtype`` (bf16 where the CPU has it natively, as autocast
+    does: fp32 weights and their gradients, low-precision activations); returns fp32."""
+
+    @staticmethod
+    def forward(ctx, x, act: str, dtype, transposed: bool, *params):
+        ws = [p.to(dtype) for p in params[0::2]]
+        bs = [p.to(dtype) for p in params[1::2]]
+        h = x.reshape(-1, x.shape[-1]).to(dtype)
+        saved = [h]
+        for w, b in zip(ws[:-1], bs[:-1], strict=True):
+            h = torch.ops.mkldnn._linear_pointwise(h, w, b, act, [], "")
+            saved.append(h)
+        if transposed:  # (out, rows): the output's features first
+            out = torch.addmm(bs[-1][:, None], ws[-1], h.t())
+        else:
+            out = torch.addmm(bs[-1], h, ws[-1].t()).reshape(*x.shape[:-1], -1)
+        ctx.act, ctx.transposed = act, transposed
+        ctx.save_for_backward(*saved, *ws)
+        return out.float()
+
+    @staticmethod
+    def backward(ctx, grad):
+        n = len(ctx.saved_tensors) // 2  # layers; hs[i] is layer i's input
+        hs, ws = ctx.saved_tensors[:n], ctx.saved_tensors[n:]
+        dtype = hs[0].dtype
+        grads: list[torch.Tensor] = []  # bias n-1, weight n-1, bias n-2, ...
+        g = grad.to(dtype)  # the gradient of layer i's output (before its activation)
+        for i in range(n - 1, -1, -1):
+            if ctx.transposed and i == n - 1:  # (out, rows)
+                grads += [g.sum(1).float(), g.mm(hs[i]).float()]
+                g = g.t().mm(ws[i])
+            else:
+                g = g.reshape(-1, g.shape[-1])
+                # sum(dtype=float32) would first copy g to fp32 (~1 ms here); bf16's sum
+                # accumulates in fp32 and rounds once, as autocast's bias gradient does
+                grads += [g.sum(0).float(), g.t().mm(hs[i]).float()]
+                if i == 0:
+                    break
+                g = g.mm(ws[i])
+            if i == 0:
+                break
+            # through layer i-1's activation, from its saved output hs[i]
+            if ctx.act == "tanh":
+                g = torch.ops.aten.tanh_backward(g, hs[i])
+            else:
+                g = torch.ops.aten.threshold_backward(g, hs[i], 0)
+        grads.reverse()  # weight 0, bias 0, weight 1, ...
+        return (None, None, None, None, *grads)
+
+
+def fused_mlp(net: nn.Sequential, x: torch.Tensor, act: str, bf16: bool,
+              transposed: bool = False) -> torch.Tensor:  # fmt: skip
+    """``net(x)`` for a Linear/activation stack through :class:`_FusedMLP`, fp32 out.
+    ``transposed``: the output as (features, rows) with the rows of ``x`` flattened; a softmax
+    over 5 actions is ~15x faster along a leading dim than along a contiguous last dim of 5."""
+    params = [t for lin in net if isinstance(lin, nn.Linear) for t in (lin.weight, lin.bias)]
+    dtype = torch.bfloat16 if bf16 else torch.float32
+    if not torch.is_grad_enabled():  # inference: the same forward, nothing saved
+        with torch.no_grad():
+            return _FusedMLP.forward(_NoCtx(), x, _POST_OPS[act], dtype, transposed, *params)
+    return _FusedMLP.apply(x, _POST_OPS[act], dtype, transposed, *params)
+
+
+class _NoCtx:
+    """Stands in for autograd's context when :class:`_FusedMLP`'s forward runs alone."""
+
+    def save_for_backward(self, *tensors) -> None:
+        pass

@@ -33,6 +33,8 @@ VARIANTS: dict[str, dict] = {
     "adam_fused": {"adam": "fused"},  # one fused Adam kernel, foreach clip
     "compile": {"compile": True},  # torch.compile of the minibatch loss (needs a C++ compiler)
     "compile_tanh_torch": {"compile": True, "activation": "tanh_torch"},  # Inductor's own tanh
+    "fused": {"fused": True},  # one fused MLP node per network (oneDNN linear + tanh)
+    "fused_bf16_off": {"fused": True, "bf16": "off"},
 }
 
 

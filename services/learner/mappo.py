@@ -23,7 +23,7 @@ from torch import nn
 
 from dagcraft.config import ADAM_IMPLS, KL_ESTIMATORS, KL_GUARDS, PPOConfig
 from dagcraft.layout import N_ACTIONS, obs_from_state
-from dagcraft.nets import Actor, Critic
+from dagcraft.nets import Actor, Critic, fused_available, fused_mlp
 from dagcraft.rollout import Rollout
 from dagcraft.services.learner.gae import gae
 from dagcraft.world import WorldSpec
@@ -77,6 +77,48 @@ def _wmean(x: torch.Tensor, w: torch.Tensor | None, count: torch.Tensor | None) 
     return (x * w.view(-1, *([1] * (x.dim() - 1)))).sum() / (count * per_row)
 
 
+def flatten(params: list[nn.Parameter]) -> torch.Tensor:
+    """One fp32 buffer holding every parameter's data and one holding their gradients: each
+    parameter becomes a view into the first, its ``.grad`` a view into the second (autograd
+    accumulates into an existing ``.grad`` in place). Returns the flat leaf the optimizer steps,
+    whose ``.grad`` is the flat gradient; the parameters keep their values."""
+    total = sum(p.numel() for p in params)
+    data, grad = torch.empty(total), torch.zeros(total)
+    o = 0
+    for p in params:
+        k = p.numel()
+        data[o : o + k].copy_(p.detach().reshape(-1))
+        p.data = data[o : o + k].view_as(p)
+        p.grad = grad[o : o + k].view_as(p)
+        o += k
+    flat = nn.Parameter(data)
+    flat.grad = grad
+    return flat
+
+
+def adam_state_for(saved: dict, params: list[nn.Parameter], *, flat: bool) -> dict:
+    """A saved Adam state in the layout this learner's optimizer has: per parameter tensor, or
+    one flat tensor (``ppo.fused``). A checkpoint of either layout resumes in the other."""
+    saved_flat = len(saved["param_groups"][0]["params"]) == 1 and len(params) > 1
+    if saved_flat == flat or not saved["state"]:
+        return saved
+    groups = [{**saved["param_groups"][0], "params": [0] if flat else list(range(len(params)))}]
+    if flat:  # per tensor -> flat (the same step count for every tensor)
+        per = [saved["state"][i] for i in range(len(params))]
+        state = {0: {"step": per[0]["step"],
+                     **{k: torch.cat([s[k].reshape(-1) for s in per])
+                        for k in ("exp_avg", "exp_avg_sq")}}}  # fmt: skip
+    else:  # flat -> per tensor
+        one, state, o = saved["state"][0], {}, 0
+        for i, p in enumerate(params):
+            k = p.numel()
+            state[i] = {"step": one["step"].clone(),
+                        **{n: one[n][o : o + k].view_as(p).clone()
+                           for n in ("exp_avg", "exp_avg_sq")}}  # fmt: skip
+            o += k
+    return {"state": state, "param_groups": groups}
+
+
 class MAPPOLearner:
     def __init__(self, spec: WorldSpec, ppo: PPOConfig, *, obs_mode: str = "hrl", seed: int = 0):
         if ppo.kl_guard not in KL_GUARDS:
@@ -96,9 +138,14 @@ class MAPPOLearner:
         critic_in = spec.state_dim + spec.n_agents * self.n_opt
         self.critic = Critic(critic_in, spec.n_agents, ppo.critic_hidden, ppo.activation)
         self.params = [*self.actor.parameters(), *self.critic.parameters()]
+        # ppo.fused: every parameter (and gradient) a view into one flat buffer, so Adam and the
+        # clip run a handful of ops on one tensor instead of on 12 (the same elementwise Adam)
+        self._flat = flatten(self.params) if ppo.fused else None
         impl = {"for_loop": {"foreach": False}, "foreach": {"foreach": True},
                 "fused": {"fused": True}}[ppo.adam]  # fmt: skip
-        self.optimizer = torch.optim.Adam(self.params, lr=ppo.lr, eps=1e-5, **impl)
+        self.optimizer = torch.optim.Adam(
+            [self._flat] if ppo.fused else self.params, lr=ppo.lr, eps=1e-5, **impl
+        )
         self._clip_foreach = ppo.adam != "for_loop"
         self.gen = torch.Generator().manual_seed(seed + 1)
         self.version = 0  # policy version: +1 per update
@@ -106,6 +153,10 @@ class MAPPOLearner:
         self.kl_early_stops = 0
         self._eye = np.eye(self.n_opt, dtype=np.float32)
         self.bf16 = ppo.bf16 == "on" or (ppo.bf16 == "auto" and native_bf16())
+        if ppo.fused and ppo.compile:
+            raise ValueError("ppo.fused and ppo.compile exclude each other (choose one)")
+        if ppo.fused and not fused_available():
+            raise ValueError("ppo.fused: true needs a torch built with MKLDNN (oneDNN)")
         self._compiled_loss = compiled(self._minibatch_loss) if ppo.compile else None
 
     def __getstate__(self) -> dict:
@@ -117,6 +168,11 @@ class MAPPOLearner:
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        if self._flat is not None:  # a copied Parameter is a clone: share one buffer again
+            old, self._flat = self._flat, flatten(self.params)
+            self.optimizer.param_groups[0]["params"] = [self._flat]
+            if old in self.optimizer.state:
+                self.optimizer.state[self._flat] = self.optimizer.state.pop(old)
         if self.cfg.compile:
             self._compiled_loss = compiled(self._minibatch_loss)
 
@@ -137,8 +193,9 @@ class MAPPOLearner:
         cfg, start = self.cfg, time.perf_counter()
         t_len, n, a = ro.actions.shape
         crit_in = torch.from_numpy(self.critic_input(ro.state, ro.options))  # (T+1, N, Sx)
-        with torch.no_grad():
-            values = self.critic(crit_in).numpy()  # (T+1, N, A)
+        with torch.no_grad():  # fused: in fp32 too (GAE's values), one oneDNN call a layer
+            values = (fused_mlp(self.critic.net, crit_in, cfg.activation, bf16=False)
+                      if cfg.fused else self.critic(crit_in)).numpy()  # (T+1, N, A)  # fmt: skip
         dones, masks = ro.dones[..., None], ro.masks[..., None]
         adv, ret = gae(ro.rewards, values, dones, cfg.gamma, cfg.gae_lambda, masks)
         # TD errors of the critic (thesis 5.3.2 / Table 9), per agent, over real transitions
@@ -159,6 +216,10 @@ class MAPPOLearner:
         paused = not real.all()
         if paused:
             batch.append(torch.from_numpy(real.astype(np.float32)))
+        # One gather a minibatch, not one per tensor: every row's data packed side by side in
+        # one fp32 matrix (the actions are small ints, exact in fp32), split after the gather.
+        packed = torch.cat([t.reshape(t_len * n, -1).float() for t in batch], dim=1)
+        widths = [t[0].numel() for t in batch]
         size = t_len * n
         mb_size = minibatch_size(size, cfg.num_minibatches)
 
@@ -171,8 +232,10 @@ class MAPPOLearner:
             for lo in range(0, size - mb_size + 1, mb_size):
                 mb = perm[lo : lo + mb_size]
                 # index_select, not t[mb]: ~4x faster gathers of rows on CPU (docs/benchmarks.md)
+                parts = packed.index_select(0, mb).split(widths, dim=1)
                 m_obs, m_act, m_logp, m_adv, m_ret, m_val, m_crit, *m_w = (
-                    t.index_select(0, mb) for t in batch
+                    p.reshape(mb_size, *t.shape[1:]).to(t.dtype).contiguous()
+                    for p, t in zip(parts, batch, strict=True)
                 )
                 m_w = m_w[0] if paused else None
                 count = m_w.sum() if paused else None
@@ -189,9 +252,13 @@ class MAPPOLearner:
                     early_stop = True  # Listing 5: this minibatch's step is not taken
                     break
                 pg_l, v_l, ent = mb_pg, mb_v, mb_ent  # the losses of the last step taken
-                self.optimizer.zero_grad(set_to_none=True)
+                if self._flat is None:
+                    self.optimizer.zero_grad(set_to_none=True)
+                else:  # the gradients accumulate into the flat buffer's views
+                    self._flat.grad.zero_()
                 loss.backward()
-                nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm, foreach=self._clip_foreach)
+                nn.utils.clip_grad_norm_(self.optimizer.param_groups[0]["params"],
+                                         cfg.max_grad_norm, foreach=self._clip_foreach)  # fmt: skip
                 self.optimizer.step()
             kls.extend(epoch_kls)
             epochs_run += 1  # an epoch the minibatch guard ended counts as run
@@ -236,10 +303,7 @@ class MAPPOLearner:
         weights and count, None when nothing in the rollout is paused."""
         cfg, a = self.cfg, m_adv.shape[-1]
         paused = m_w is not None
-        with self._autocast(self.bf16):
-            logits = self.actor.net(m_obs)
-        logp_all = torch.log_softmax(logits.float(), dim=-1)  # (m, A, 5)
-        new_logp = logp_all.gather(-1, m_act.unsqueeze(-1)).squeeze(-1)
+        new_logp, ent_rows = self._policy(m_obs, m_act)  # (m, A) each
         logratio = new_logp - m_logp
         ratio = logratio.exp()
         mb_adv = m_adv
@@ -253,9 +317,8 @@ class MAPPOLearner:
         pg_l = _wmean(torch.max(
             -mb_adv * ratio, -mb_adv * ratio.clamp(1 - cfg.clip_eps, 1 + cfg.clip_eps)
         ), m_w, count)  # fmt: skip
-        ent = _wmean(-(logp_all.exp() * logp_all).sum(-1), m_w, count)
-        with self._autocast(self.bf16):
-            v = self.critic(m_crit).float()
+        ent = _wmean(ent_rows, m_w, count)
+        v = self._forward(self.critic, m_crit)
         if cfg.clip_vloss:
             v_clip = m_val + (v - m_val).clamp(-cfg.clip_eps, cfg.clip_eps)
             v_l = 0.5 * _wmean(torch.max((v - m_ret) ** 2, (v_clip - m_ret) ** 2), m_w, count)
@@ -263,6 +326,29 @@ class MAPPOLearner:
             v_l = 0.5 * _wmean((v - m_ret) ** 2, m_w, count)
         loss = pg_l - cfg.ent_coef * ent + cfg.vf_coef * v_l
         return loss, pg_l, v_l, ent, ratio, logratio
+
+    def _policy(self, m_obs: torch.Tensor, m_act: torch.Tensor):
+        """The taken actions' log-probabilities and the policy's entropy, per (row, agent).
+        Fused, the logits come as (actions, rows): the softmax's reductions then run across
+        rows instead of along a contiguous dim of 5 (~15x faster on CPU, docs/benchmarks.md)."""
+        if self.cfg.fused:
+            logp_t = torch.log_softmax(
+                fused_mlp(self.actor.net, m_obs, self.cfg.activation, self.bf16, transposed=True),
+                dim=0,
+            )  # (5, m * A)
+            new_logp = logp_t.gather(0, m_act.reshape(1, -1)).view_as(m_act)
+            return new_logp, -(logp_t.exp() * logp_t).sum(0).view_as(m_act)
+        logp_all = torch.log_softmax(self._forward(self.actor.net, m_obs), dim=-1)  # (m, A, 5)
+        new_logp = logp_all.gather(-1, m_act.unsqueeze(-1)).squeeze(-1)
+        return new_logp, -(logp_all.exp() * logp_all).sum(-1)
+
+    def _forward(self, net: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        """A network's minibatch forward, fp32 out: autocast, or the fused MLP (``ppo.fused``;
+        ``net`` a layer stack or a module holding one as ``.net``)."""
+        if self.cfg.fused:
+            return fused_mlp(getattr(net, "net", net), x, self.cfg.activation, self.bf16)
+        with self._autocast(self.bf16):
+            return net(x).float()
 
     @staticmethod
     def _approx_kl(ratio: torch.Tensor, logratio: torch.Tensor, w=None, count=None,
@@ -289,9 +375,11 @@ class MAPPOLearner:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        self.actor.load_state_dict(state["actor"])
+        self.actor.load_state_dict(state["actor"])  # copies into the parameters (flat views stay)
         self.critic.load_state_dict(state["critic"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        self.optimizer.load_state_dict(
+            adam_state_for(state["optimizer"], self.params, flat=self._flat is not None)
+        )
         self.gen.set_state(state["gen"])
         self.version = state["version"]
         self.updates = state["updates"]
