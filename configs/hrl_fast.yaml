@@ -5,6 +5,8 @@
 # generated ones, K = 2-4) and checked on the suite's other 7; figures, the stages and what
 # did not pay (more epochs alone, 32 envs, a higher lr) in docs/benchmarks.md. For thesis
 # reproductions use configs/hrl_oracle.yaml.
+# ppo.fused (since 2026-12-24): the fused update, the same update to float rounding, ~1.1x
+# faster here (minibatches of 1,024 rows; ~1.4x at Table 7's 4,096): docs/benchmarks.md.
 name: hrl_fast
 mode: hrl
 num_envs: 64
@@ -14,3 +16,4 @@ commander:
   backend: oracle
 ppo:
   num_minibatches: 8
+  fused: true

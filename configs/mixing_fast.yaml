@@ -5,6 +5,7 @@
 # steps (lambda_decay_updates 1000) did not help, so Table 3's 500 updates stay. Figures in
 # docs/benchmarks.md, "Sample-efficient presets". For thesis reproductions use
 # configs/mixing_scripted.yaml.
+# ppo.fused (since 2026-12-24): the fused update (docs/benchmarks.md, "The fused update").
 name: mixing_fast
 mode: mixing
 enemy_mode: static
@@ -15,6 +16,7 @@ commander:
   backend: scripted
 ppo:
   num_minibatches: 8
+  fused: true
 mixing:
   ema: true
   rollback: false

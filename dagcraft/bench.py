@@ -143,6 +143,23 @@ def gemm_peak(learner, rows_actor: int, rows_critic: int, seconds: float = 2.0) 
     return rounds * flops_per_round / (time.perf_counter() - t0)
 
 
+def _fused_flop_formulas() -> dict:
+    """FlopCounterMode's formula for oneDNN's fused linear (``ppo.fused``'s forward), which
+    torch does not count: the matmul's 2 m k n, as for ``addmm`` (the epilogue counts none)."""
+    import math
+
+    import torch
+
+    op = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None)
+    if op is None:
+        return {}
+
+    def linear_pointwise(x_shape, w_shape, *args, out_shape=None, **kwargs) -> int:
+        return 2 * math.prod(x_shape[:-1]) * x_shape[-1] * w_shape[0]
+
+    return {op: linear_pointwise}  # keyed by the overload packet, as torch's own formulas
+
+
 def update_profile(trainer, rollouts: list, gemm_seconds: float = 2.0) -> dict[str, Any]:
     """From the same run: the learner alone on the run's own last rollouts (a copy of it, so
     the run is untouched), the FLOPs those updates do (counted by torch's FlopCounterMode on
@@ -167,7 +184,7 @@ def update_profile(trainer, rollouts: list, gemm_seconds: float = 2.0) -> dict[s
         return t
 
     counted = twin(compile_=False)
-    with FlopCounterMode(display=False) as fc:
+    with FlopCounterMode(display=False, custom_mapping=_fused_flop_formulas()) as fc:
         for ro in rollouts:
             counted.update(ro)
     flops = fc.get_total_flops()

@@ -140,3 +140,19 @@ def test_the_update_profile_runs_every_epoch_of_the_replayed_updates(tmp_path):
         flops[epochs] = out["update_flops_per_step"]
     # all epochs, plus one forward critic pass per update (the values for GAE)
     assert 1.7 < flops[4] / flops[2] < 2.0, flops
+
+
+def test_the_profile_counts_the_fused_updates_flops_as_the_unfused_ones(tmp_path):
+    """`ppo.fused` computes the same matmuls, partly in oneDNN's fused linear, which torch's
+    FLOP counter does not know: the profile counts it, so the fraction of peak compares."""
+    from dagcraft.bench import bench_train
+
+    flops = {}
+    for fused in (False, True):
+        cfg = load_config(suite_path().parents[1] / "configs" / "hrl_oracle.yaml")
+        cfg.num_envs, cfg.num_steps, cfg.log_every = 8, 16, 1000
+        cfg.ppo.torch_threads, cfg.ppo.fused = 1, fused
+        cfg.run_dir = str(tmp_path / f"f{fused}")
+        out = bench_train(cfg, max_steps=8 * 16 * 5, eval_episodes=0, profile=True)
+        flops[fused] = out["update_flops_per_step"]
+    assert flops[True] == flops[False] > 0
