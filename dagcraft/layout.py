@@ -43,16 +43,21 @@ def write_state(spec: WorldSpec, out, x, y, hp, ex, ey, ehp, bits, t) -> np.ndar
     a, slots = spec.n_agents, spec.inventory_slots
     sx = f32(1.0 / (spec.width - 1)) if spec.normalize_positions else f32(1.0)
     sy = f32(1.0 / (spec.height - 1)) if spec.normalize_positions else f32(1.0)
-    out[..., 0 : 2 * a : 2] = x.astype(f32) * sx
-    out[..., 1 : 2 * a : 2] = y.astype(f32) * sy
-    out[..., 2 * a : 3 * a] = hp.astype(f32) * f32(1.0 / spec.agent_hp)
+
+    def scaled(src, scale, dst) -> None:  # dst = float32(src) * scale, in one call
+        np.multiply(src, scale, out=dst, dtype=f32, casting="unsafe")
+
+    scaled(x, sx, out[..., 0 : 2 * a : 2])
+    scaled(y, sy, out[..., 1 : 2 * a : 2])
+    scaled(hp, f32(1.0 / spec.agent_hp), out[..., 2 * a : 3 * a])
     o = 3 * a
     e_scale = f32(1.0 / spec.enemy.hp) if spec.enemy is not None else f32(0.0)
-    out[..., o] = ex.astype(f32) * sx
-    out[..., o + 1] = ey.astype(f32) * sy
-    out[..., o + 2] = ehp.astype(f32) * e_scale
-    out[..., o + 3 : o + 3 + slots] = spec.inventory_table[bits.astype(np.intp)]
-    out[..., -1] = t.astype(f32) * f32(1.0 / spec.episode_length)
+    scaled(ex, sx, out[..., o])
+    scaled(ey, sy, out[..., o + 1])
+    scaled(ehp, e_scale, out[..., o + 2])
+    # take, not fancy indexing: ~2x faster at these sizes (docs/benchmarks.md, Simulator)
+    out[..., o + 3 : o + 3 + slots] = spec.inventory_table.take(bits, axis=0)
+    scaled(t, f32(1.0 / spec.episode_length), out[..., -1])
     return out
 
 
@@ -67,10 +72,10 @@ def write_obs(spec: WorldSpec, out, state, per_agent, mode: str) -> np.ndarray:
     if mode == "hrl":
         out[..., 2:5] = state[..., None, o : o + 3]
         out[..., 5 : 5 + slots] = state[..., None, o + 3 : o + 3 + slots]
-        out[..., 5 + slots :] = _eye(len(spec.options))[per_agent]
+        out[..., 5 + slots :] = _eye(len(spec.options)).take(per_agent, axis=0)
     elif mode == "mixing":
         g = goal_bits(len(spec.targets))
-        out[..., 2 : 2 + g] = goal_codes(len(spec.targets))[per_agent]
+        out[..., 2 : 2 + g] = goal_codes(len(spec.targets)).take(per_agent, axis=0)
         out[..., 2 + g : 2 + g + slots] = state[..., None, o + 3 : o + 3 + slots]
     else:
         raise ValueError(f"unknown obs mode {mode!r}")

@@ -279,39 +279,43 @@ class CraftSim:
         rewards.fill(spec.step_penalty)
         before = bits.copy()
 
+        # Lookups use ndarray.take, not fancy indexing: ~2x faster at these sizes.
         # 1. movement (interact has dx = dy = 0)
-        nx = x + _DX[actions]
-        ny = y + _DY[actions]
+        nx = x + _DX.take(actions)
+        ny = y + _DY.take(actions)
         np.clip(nx, 0, w - 1, out=nx)
         np.clip(ny, 0, self._h - 1, out=ny)
         cell = ny * w + nx
         if self._crossing_shift >= 0:
             offset = ((bits >> self._crossing_shift) & 1) * (w * self._h)
-            ok = self._passable[cell + offset[:, None]]
+            ok = self._passable.take(cell + offset[:, None])
         else:
-            ok = self._passable[cell]
+            ok = self._passable.take(cell)
         np.copyto(x, nx, where=ok)
         np.copyto(y, ny, where=ok)
         np.copyto(cell, y * w + x, where=~ok)
 
         # 2. subtask interactions through the compiled table, agent by agent
         interact = actions == INTERACT
-        zone1 = self._zone1[cell] * interact
-        if self.n_agents == 2:
-            present = 1 + (self._zone1[cell[:, 0]] == self._zone1[cell[:, 1]])
-            present = np.stack([present, present], axis=1)
+        z = self._zone1.take(cell)
+        zone1 = z * interact
+        if self.n_agents == 2:  # the agents in each agent's zone, the same for both
+            both = 1 + (z[:, 0] == z[:, 1])
+            present = (both, both)
         else:
-            z = self._zone1[cell]
-            present = (z[:, :, None] == z[:, None, :]).sum(axis=2)
+            counts = (z[:, :, None] == z[:, None, :]).sum(axis=2)
+            present = tuple(counts[:, k] for k in range(self.n_agents))
         zs, is_ = self._craft_stride
         terminal = np.zeros(self.num_envs, bool)
         for k in range(self.n_agents):
-            code = self._craft[zone1[:, k] * zs + bits * is_ + present[:, k]]
-            bits |= self._sub_bit[code]
+            code = self._craft.take(zone1[:, k] * zs + bits * is_ + present[k])
+            if not code.any():  # nobody made anything: every lookup below would be a no-op
+                continue
+            bits |= self._sub_bit.take(code)
             if self._consumes:  # a subtask that uses up what it required
-                bits &= self._sub_clear[code]
-            rewards += self._sub_reward[code]
-            terminal |= self._sub_terminal[code]
+                bits &= self._sub_clear.take(code)
+            rewards += self._sub_reward.take(code)
+            terminal |= self._sub_terminal.take(code)
 
         # 3. the enemy: attacks by agents, then its move and its attack
         game_over = self.game_over
@@ -343,46 +347,64 @@ class CraftSim:
         self.build_obs()
 
     def _enemy_phase(self, interact: np.ndarray, cell: np.ndarray) -> np.ndarray:
+        # Few, whole-array NumPy calls: at 1,024 envs each call costs ~1-3 us whatever it does,
+        # so the distances are computed once per enemy position and reused.
         e = self.spec.enemy
         x, y, ex, ey, bits = self.x, self.y, self.ex, self.ey, self.bits
         alive = self.ehp > 0
-        near = np.maximum(np.abs(x - ex[:, None]), np.abs(y - ey[:, None])) <= e.reach
-        armed = (bits & self._enemy_req) == self._enemy_req
-        attackers = (interact & near).sum(axis=1) * (alive & armed)
-        damage = np.where(attackers >= 2, e.damage_both, attackers * e.damage_solo)
-        self.ehp -= damage.astype(np.int32)
-        np.maximum(self.ehp, 0, out=self.ehp)
-        killed = alive & (self.ehp <= 0)
-        bits |= killed * self._enemy_bit
-        self.rewards += killed * self._enemy_reward
-        alive &= ~killed
+        adx = np.abs(x - ex[:, None])
+        ady = np.abs(y - ey[:, None])
+        near = np.maximum(adx, ady) <= e.reach
+        striking = interact & near
+        killed = np.zeros(self.num_envs, bool)
+        if striking.any():  # else no damage: the enemy's HP and everything below stay
+            armed = (bits & self._enemy_req) == self._enemy_req
+            attackers = np.count_nonzero(striking, axis=1) * (alive & armed)
+            damage = np.where(attackers >= 2, e.damage_both, attackers * e.damage_solo)
+            ehp = self.ehp
+            ehp -= damage.astype(np.int32)
+            np.maximum(ehp, 0, out=ehp)
+            killed = alive & (ehp <= 0)
+            if killed.any():
+                bits |= killed * self._enemy_bit
+                self.rewards += killed * self._enemy_reward
+                alive &= ~killed
 
         if self.enemy_mode == "dynamic":
-            # chase the nearest agent inside the territory; go home when there is none
+            # chase the nearest agent inside the territory (the first of equals); go home when
+            # there is none
             inside = self._territory[cell]
-            dist = np.abs(x - ex[:, None]) + np.abs(y - ey[:, None])
-            dist = np.where(inside, dist, 1 << 30)
-            k = dist.argmin(axis=1)
-            chase = inside[self._all, k]
-            tx = np.where(chase, x[self._all, k], e.home[0])
-            ty = np.where(chase, y[self._all, k], e.home[1])
+            dist = np.where(inside, adx + ady, 1 << 30)
+            chase = inside.any(axis=1)  # argmin then picks an agent inside
+            if self.n_agents == 2:
+                second = dist[:, 1] < dist[:, 0]
+                kx, ky = np.where(second, x[:, 1], x[:, 0]), np.where(second, y[:, 1], y[:, 0])
+            else:
+                k = dist.argmin(axis=1)
+                kx, ky = x[self._all, k], y[self._all, k]
+            tx = np.where(chase, kx, e.home[0])
+            ty = np.where(chase, ky, e.home[1])
             ddx, ddy = tx - ex, ty - ey
-            reached = np.where(
-                chase, np.maximum(np.abs(ddx), np.abs(ddy)) <= e.reach, (ddx == 0) & (ddy == 0)
-            )
-            move = alive & ~reached & (self.t % e.move_every == 0)
-            along_x = np.abs(ddx) >= np.abs(ddy)
-            ex += move * along_x * np.sign(ddx)
-            ey += move * ~along_x * np.sign(ddy)
-            x0, x1, y0, y1 = self._terr_box
-            np.clip(ex, x0, x1, out=ex)
-            np.clip(ey, y0, y1, out=ey)
-            near = np.maximum(np.abs(x - ex[:, None]), np.abs(y - ey[:, None])) <= e.reach
+            adx_t, ady_t = np.abs(ddx), np.abs(ddy)
+            reached = np.where(chase, np.maximum(adx_t, ady_t) <= e.reach, (ddx == 0) & (ddy == 0))
+            move = alive & ~reached
+            if e.move_every > 1:
+                move &= self.t % e.move_every == 0
+            if move.any():
+                along_x = adx_t >= ady_t
+                ex += (move & along_x) * np.sign(ddx)
+                ey += (move & ~along_x) * np.sign(ddy)
+                x0, x1, y0, y1 = self._terr_box
+                np.clip(ex, x0, x1, out=ex)
+                np.clip(ey, y0, y1, out=ey)
+                near = np.maximum(np.abs(x - ex[:, None]), np.abs(y - ey[:, None])) <= e.reach
 
         if e.attack > 0:
             hit = near & alive[:, None]
-            scale = np.where(bits & self._armor_bit, np.float32(e.armor_factor), np.float32(1.0))
-            self.hp -= hit * (np.float32(e.attack) * scale)[:, None]
+            if hit.any():
+                scale = np.where(bits & self._armor_bit, np.float32(e.armor_factor),
+                                 np.float32(1.0))  # fmt: skip
+                self.hp -= hit * (np.float32(e.attack) * scale)[:, None]
         return killed if self._enemy_terminal else np.zeros(self.num_envs, bool)
 
     # ------------------------------------------------------------------------------------------
