@@ -485,3 +485,16 @@ def test_the_adam_implementations_make_the_same_update():
             assert torch.allclose(a, b, atol=1e-5), impl
     with pytest.raises(ValueError, match=r"ppo\.adam"):
         MAPPOLearner(SPEC, PPOConfig(adam="sgd"))
+
+
+@pytest.mark.parametrize("act", ["tanh", "tanh_torch", "relu"])
+def test_the_rollouts_forward_is_the_actors_bit_for_bit(act):
+    """The sim samples actions from ``Actor.act_log_probs`` (the forward without the module
+    machinery): exactly the actor's log-probabilities, so a rollout is the same either way."""
+    from dagcraft.nets import Actor
+
+    torch.manual_seed(0)
+    actor = Actor(25, N_ACTIONS, 64, act)
+    obs = torch.randn(256, 2, 25)
+    with torch.inference_mode():
+        assert torch.equal(actor.act_log_probs(obs), actor(obs))

@@ -144,7 +144,7 @@ class SimWorker:
                 raw[k][t] = getattr(sim, k)
             active = ~ctrl.pending if self.hrl else None
             with torch.inference_mode():
-                logp_all = self.actor(obs_t)
+                logp_all = self.actor.act_log_probs(obs_t)
                 act = sample(logp_all, self.gen)
                 logp = logp_all.gather(-1, act.unsqueeze(-1)).squeeze(-1)
             act_np = act.numpy()
