@@ -220,7 +220,7 @@ def update_profile(trainer, rollouts: list, gemm_seconds: float = 2.0) -> dict[s
 
 def bench_train(
     cfg, *, max_steps: int, eval_episodes: int = 1000, goal_rate: float = 0.9,
-    overlap: bool = False, profile: bool = True, sinks: Sequence = (),
+    overlap: bool | str = False, profile: bool = True, sinks: Sequence = (),
 ) -> dict[str, Any]:  # fmt: skip
     """Train in process until ``goal_rate`` of the last ``stats_window`` (1,000) finished
     episodes got the goal, or ``max_steps``; then freeze the policy and run ``eval_episodes``
@@ -259,7 +259,7 @@ def bench_train(
         "steps_to_first_goal": tr.first_reach.get(goal) if goal else None,
         "steps_to_goal90": tr.steps_to_goal90,
         "wall_s": round(wall, 1),
-        "overlap": trainer.overlap,
+        "overlap": "process" if trainer.process is not None else trainer.overlap,
         "env_steps_per_s": round(trainer.learner_driver.env_steps / wall),
         "update_s_fraction": round(sum(h["update_seconds"] for h in hist) / max(wall, 1e-9), 3),
         "first_reach": {s: tr.first_reach.get(s) for s in trainer.spec.topo_order},

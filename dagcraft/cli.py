@@ -208,10 +208,12 @@ def _train_args(p: argparse.ArgumentParser) -> None:
                         "`dagcraft up --deterministic`'s update for update (slower)")  # fmt: skip
     p.add_argument("--record", action="store_true",
                    help="record every message to RUN_DIR/segment-NNN.mcap, as `dagcraft up` does")  # fmt: skip
-    p.add_argument("--overlap", action="store_true",
+    p.add_argument("--overlap", nargs="?", const="thread", default=False,
+                   choices=["thread", "process"],
                    help="collect the next rollout during the update (policy lag 1, a core "
-                        "each, as the services run); measured slower than in turn on a 2-core "
-                        "host where the update dominates (docs/benchmarks.md)")  # fmt: skip
+                        "each, as the services run): in a thread, or (`--overlap process`) "
+                        "in a child process, free of the GIL (HRL, programmed commanders); "
+                        "figures in docs/benchmarks.md")  # fmt: skip
     _set_arg(p)
     _tensorboard_arg(p)
 
@@ -448,8 +450,10 @@ def _bench_train_args(p: argparse.ArgumentParser) -> None:
                    help="services: in-process vs OS processes over Zenoh, side by side")  # fmt: skip
     p.add_argument("--sim-workers", type=int, default=1)
     p.add_argument("--run-dir", type=Path, default=None)
-    p.add_argument("--overlap", action="store_true",
-                   help="in process: collect the next rollout during the update (policy lag 1)")  # fmt: skip
+    p.add_argument("--overlap", nargs="?", const="thread", default=False,
+                   choices=["thread", "process"],
+                   help="in process: collect the next rollout during the update (policy lag "
+                        "1), in a thread or a child process")  # fmt: skip
     p.add_argument("--no-profile", action="store_true",
                    help="skip the learner-alone / sim-alone / FLOP / matmul-peak profile")  # fmt: skip
     p.add_argument("--record", action="store_true",

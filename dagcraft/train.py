@@ -27,6 +27,7 @@ from dagcraft.proto import pb
 from dagcraft.services.commander.driver import CommanderDriver
 from dagcraft.services.learner.driver import LearnerDriver
 from dagcraft.services.sim.driver import SimDriver
+from dagcraft.simproc import SimProcess
 from dagcraft.transport import LocalTransport, RecordingSink
 from dagcraft.wiring import connect
 from dagcraft.world import WorldSpec, load_world
@@ -51,6 +52,10 @@ class Trainer:
     rollout k: policy lag 1, as the services run, each role on its own core. Off (the default:
     measured faster on a 2-core host where the update dominates, docs/benchmarks.md): strictly
     in turn, a run that is a function of its seed; ``--deterministic`` implies it."""
+    process: SimProcess | None = None
+    """``overlap="process"``: the sim and its commander in a child process (dagcraft/simproc.py),
+    connected to this transport by a pipe; ``sim`` and ``commander_driver`` are then local
+    copies on a transport of their own (evaluation and the benchmark's profile use them)."""
     _collecting: threading.Thread | None = dataclasses.field(default=None, repr=False)
     _collect_error: list = dataclasses.field(default_factory=list, repr=False)
 
@@ -95,7 +100,13 @@ class Trainer:
     def step(self) -> dict[str, Any]:
         """One update: the sim's rollout, then the learner's update on it (with ``overlap``:
         the update on the rollout collected during the previous update, while the sim
-        collects the next)."""
+        collects the next; with ``process``, the child collects the next)."""
+        if self.process is not None:
+            self.process.check()
+            stats = self.learner_driver.step(self.process.failed, block=True)
+            self.process.check()
+            assert stats is not None, "the learner had no rollout to train on"
+            return stats
         if not self.overlap:
             self.sim.step()
             stats = self.learner_driver.step(block=False)
@@ -125,7 +136,12 @@ class Trainer:
 
     def finish_collecting(self) -> None:
         """Wait for the rollout in collection (an overlapped run's last one is not trained
-        on; its env steps are the sim's, not the learner's)."""
+        on; its env steps are the sim's, not the learner's). A sim process is stopped, and the
+        local sim given the final policy."""
+        if self.process is not None:
+            self.process.close()
+            self.sim.worker.load_policy(self.learner.actor.state_dict(), self.learner.version)
+            return
         self._join()
         self._collecting = None
 
@@ -135,13 +151,18 @@ class Trainer:
     def extra_state(self) -> dict:
         """What the in-process checkpoint holds besides the learner's part (an overlapped
         run's rollout in collection is finished first: the envs are not saved mid-step; that
-        rollout is then not trained on after a resume)."""
+        rollout is then not trained on after a resume; a sim process's envs are not saved, as
+        in a services run)."""
+        if self.process is not None:
+            return {}
         self._join()
         return {"sims": {0: self.sim.state_dict()}, "commander": self.commander_driver.state_dict()}
 
     def restore(self, state: dict) -> None:
         """The sims' envs and the commander from a checkpoint (a services checkpoint has only
-        the learner's part: the envs then start afresh)."""
+        the learner's part: the envs then start afresh, as they do with a sim process)."""
+        if self.process is not None:
+            return
         if "sims" in state:
             self.sim.load_state_dict(state["sims"][0])
         if "commander" in state:
@@ -150,24 +171,38 @@ class Trainer:
 
 def build_trainer(cfg: TrainConfig, spec: WorldSpec | None = None, *, sinks=(),
                   deterministic: bool = False, tensorboard: str | Path | None = None,
-                  resume: bool = False, backend=None, overlap: bool = False) -> Trainer:  # fmt: skip
+                  resume: bool = False, backend=None,
+                  overlap: bool | str = False) -> Trainer:  # fmt: skip
     """Wire the drivers on a local transport and start the learner (from the run's checkpoint
     when ``resume``). ``sinks`` see every message (recordings, taps); ``backend`` replaces the
-    configured commander backend (tests); ``overlap`` (not with ``deterministic``): see
-    :class:`Trainer`, the two roles then share ``ppo.torch_threads`` (one each on 2)."""
+    configured commander backend (tests); ``overlap`` (not with ``deterministic``): True or
+    "thread", or "process" (the sim in a child process): see :class:`Trainer`; the two roles
+    then share ``ppo.torch_threads`` (one each on 2)."""
     cfg.validate()
+    if overlap not in (False, True, "thread", "process"):
+        raise ValueError(f"overlap must be False, 'thread' or 'process', not {overlap!r}")
     spec = spec or load_world(cfg.world)
-    overlap = overlap and not deterministic
+    in_child = overlap == "process" and not deterministic
+    overlap = bool(overlap) and not deterministic and not in_child
     threads = 1 if deterministic else cfg.ppo.torch_threads
-    torch.set_num_threads(max(1, threads // 2) if overlap else threads)
+    torch.set_num_threads(max(1, threads // 2) if overlap or in_child else threads)
     run_dir = Path(cfg.run_dir or Path("runs") / cfg.name)
     transport = LocalTransport(spec, cfg.name, roundtrip=deterministic, sinks=list(sinks))
-    sim = SimDriver(spec, cfg, transport, max_policy_lag=0)
-    commander = CommanderDriver(spec, cfg, transport, backend=backend, inline=True)
+    # with a sim process, the local sim and commander are on a transport of their own
+    local = LocalTransport(spec, cfg.name) if in_child else transport
+    sim = SimDriver(spec, cfg, local, max_policy_lag=0)
+    commander = CommanderDriver(spec, cfg, local, backend=backend, inline=True)
     learner = LearnerDriver(spec, cfg, transport, run_dir=run_dir, tensorboard=tensorboard)
-    trainer = Trainer(cfg, spec, transport, sim, learner, commander, overlap=overlap)
+    process = None
+    if in_child:
+        connect(transport, learner=learner)
+        connect(local, sims=[sim], commander=commander)
+        process = SimProcess(cfg, transport)  # before the learner publishes its first policy
+    else:
+        connect(transport, sims=[sim], learner=learner, commander=commander)
+    trainer = Trainer(cfg, spec, transport, sim, learner, commander, overlap=overlap,
+                      process=process)  # fmt: skip
     learner.extra_state = trainer.extra_state
-    connect(transport, sims=[sim], learner=learner, commander=commander)
     state = learner.start(resume=resume)
     if state is not None:
         trainer.restore(state)
@@ -184,7 +219,7 @@ def train(
     tensorboard: str | Path | None = None,
     sinks=(),
     deterministic: bool = False,
-    overlap: bool = False,
+    overlap: bool | str = False,
 ) -> Trainer:
     """Train until the run is over (``cfg.total_steps`` env steps or ``stop_at_goal_rate``),
     ``max_updates``, or the callback returns True. Writes ``stats.jsonl`` and the checkpoint

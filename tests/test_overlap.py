@@ -66,3 +66,54 @@ def test_an_error_in_the_collecting_thread_reaches_the_caller(tmp_path) -> None:
     with pytest.raises(RuntimeError, match="env exploded"):
         tr.step()
     assert len(calls) == 3
+
+
+# ---- the sim in a child process (`--overlap process`, dagcraft/simproc.py) --------------------
+def test_a_sim_process_trains_with_lag_one_and_stops_with_the_run(tmp_path) -> None:
+    """The child collects with the policies the learner sends it (lag 0 first, then at most
+    1), the learner trains on what it sends back, and the child exits when the run ends. The
+    checkpoint holds the learner's part only, and a resume continues the update count."""
+    cfg = small("hrl_oracle", tmp_path)
+    tr = train(cfg, progress=False, max_updates=6, overlap="process")
+    assert tr.process is not None and not tr.overlap
+    lags = [h["policy_lag"] for h in tr.history]
+    assert len(lags) == 6 and lags[0] == 0 and set(lags) <= {0, 1} and 1 in lags, lags
+    assert all(h["samples"] > 0 for h in tr.history)
+    assert tr.process.proc.exitcode == 0 and tr.process.done.is_set()
+    # the local sim (evaluation, the benchmark's profile) holds the final policy
+    assert tr.sim.worker.policy_version == tr.learner.version == 6
+    assert "sims" not in tr.extra_state()
+    again = train(cfg, resume=True, progress=False, max_updates=2, overlap="process")
+    assert [h["update"] for h in again.history][-2:] == [7, 8]
+    assert again.process.proc.exitcode == 0
+
+
+def test_a_sim_process_that_dies_is_an_error_in_the_caller(tmp_path) -> None:
+    tr = build_trainer(small("hrl_oracle", tmp_path), overlap="process")
+
+    def step_until_it_fails() -> None:
+        for _ in range(50):  # the rollout in flight may still arrive first
+            tr.step()
+
+    try:
+        tr.step()
+        tr.process.proc.kill()
+        with pytest.raises(RuntimeError, match="sim process"):
+            step_until_it_fails()
+    finally:
+        tr.finish_collecting()
+    assert not tr.process.proc.is_alive()
+
+
+@pytest.mark.parametrize(("name", "overrides", "match"), [
+    ("mixing_scripted", {}, "HRL runs only"),
+    ("hrl_oracle", {"backend": "hf"}, "programmed commander"),
+])  # fmt: skip
+def test_what_a_sim_process_cannot_run_is_refused(tmp_path, name, overrides, match) -> None:
+    cfg = small(name, tmp_path)
+    for k, v in overrides.items():
+        setattr(cfg.commander, k, v)
+    with pytest.raises(ValueError, match=match):
+        build_trainer(cfg, overlap="process")
+    with pytest.raises(ValueError, match="overlap must be"):
+        build_trainer(small("hrl_oracle", tmp_path / "x"), overlap="fork")
