@@ -35,6 +35,8 @@ VARIANTS: dict[str, dict] = {
     "compile_tanh_torch": {"compile": True, "activation": "tanh_torch"},  # Inductor's own tanh
     "fused": {"fused": True},  # one fused MLP node per network (oneDNN linear + tanh)
     "fused_bf16_off": {"fused": True, "bf16": "off"},
+    "fused_adam_fused": {"fused": True, "adam": "fused"},  # one Adam kernel on the flat buffer
+    "fused_adam_foreach": {"fused": True, "adam": "foreach"},
 }
 
 
