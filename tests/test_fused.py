@@ -158,3 +158,26 @@ def test_the_parameters_stay_views_of_one_buffer_through_copies_and_checkpoints(
 def test_fused_and_compile_together_are_refused():
     with pytest.raises(ValueError, match=r"ppo\.fused"):
         MAPPOLearner(THESIS, PPOConfig(fused=True, compile=True))
+
+
+def test_the_written_out_clip_and_adam_are_torchs_bit_for_bit():
+    """On the flat buffer the clip and the Adam step are written out (no optimizer Python per
+    minibatch): from the same start and gradients, the same parameters and moments as
+    ``clip_grad_norm_`` + ``torch.optim.Adam.step``, with gradients clipped and not."""
+    from torch import nn
+
+    ppo = PPOConfig(fused=True)
+    ours = MAPPOLearner(THESIS, ppo, seed=0)
+    ref = copy.deepcopy(ours)
+    torch.manual_seed(1)
+    for it in range(6):
+        g = torch.randn_like(ours._flat) * (10.0 if it % 2 else 0.01)  # over and under the clip
+        ours._flat.grad.copy_(g)
+        ref._flat.grad.copy_(g)
+        ours._clip_and_step_flat()
+        nn.utils.clip_grad_norm_([ref._flat], ppo.max_grad_norm)
+        ref.optimizer.step()
+        assert torch.equal(ours._flat, ref._flat), it
+        for key in ("step", "exp_avg", "exp_avg_sq"):
+            assert torch.equal(ours.optimizer.state[ours._flat][key],
+                               ref.optimizer.state[ref._flat][key]), (it, key)  # fmt: skip
