@@ -91,8 +91,14 @@ def _child_main(cfg: TrainConfig, conn, wanted: set[str]) -> None:
         while not stop.is_set():
             if sim.wait_ready(stop, 0.1):
                 sim.step()
+        final = {
+            "controller": dict(sim.worker.controller.counters),
+            "sim": dict(sim.counters),
+            "commander": dict(commander.commander.counters) if commander.commander else {},
+            "driver": dict(commander.counters),
+        }
         with lock:
-            conn.send(_DONE)
+            conn.send((_DONE, final))
     except BaseException:  # reported to the parent, which raises it
         with lock:
             conn.send((_ERROR, traceback.format_exc()))
@@ -121,6 +127,8 @@ class SimProcess:
         self.failed = threading.Event()
         self.error: str | None = None
         self.done = threading.Event()
+        self.final: dict = {}
+        """The child's counters at its end (its options controller, sim driver, commander)."""
         for topic in TO_CHILD:
             transport.subscribe(topic, self._forwarder(topic))
         self._reader = threading.Thread(target=self._read, name="from-sim", daemon=True)
@@ -139,7 +147,8 @@ class SimProcess:
         try:
             while True:
                 msg = self.conn.recv()
-                if msg == _DONE:
+                if msg[0] == _DONE:
+                    self.final = msg[1]
                     self.done.set()
                     return
                 if msg[0] == _ERROR:

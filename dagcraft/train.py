@@ -137,10 +137,17 @@ class Trainer:
     def finish_collecting(self) -> None:
         """Wait for the rollout in collection (an overlapped run's last one is not trained
         on; its env steps are the sim's, not the learner's). A sim process is stopped, and the
-        local sim given the final policy."""
+        local sim given the final policy and the child's counters."""
         if self.process is not None:
             self.process.close()
             self.sim.worker.load_policy(self.learner.actor.state_dict(), self.learner.version)
+            # the run's counters are the child's: the local copies report them
+            final = self.process.final
+            self.sim.worker.controller.counters.update(final.get("controller", {}))
+            self.sim.counters.update(final.get("sim", {}))
+            self.commander_driver.counters.update(final.get("driver", {}))
+            if self.commander is not None:
+                self.commander.counters.update(final.get("commander", {}))
             return
         self._join()
         self._collecting = None

@@ -82,6 +82,9 @@ def test_a_sim_process_trains_with_lag_one_and_stops_with_the_run(tmp_path) -> N
     assert tr.process.proc.exitcode == 0 and tr.process.done.is_set()
     # the local sim (evaluation, the benchmark's profile) holds the final policy
     assert tr.sim.worker.policy_version == tr.learner.version == 6
+    # ... and reports the child's counters (the commander answered the child's queries)
+    queries = tr.sim.worker.controller.counters["queries"]
+    assert queries > 0 and tr.commander.counters["requests"] == queries
     assert "sims" not in tr.extra_state()
     again = train(cfg, resume=True, progress=False, max_updates=2, overlap="process")
     assert [h["update"] for h in again.history][-2:] == [7, 8]
