@@ -138,8 +138,12 @@ class SimProcess:
         def send(data: Any) -> None:
             if self.failed.is_set() or self.done.is_set():
                 return
-            with self._lock:
-                self.conn.send((topic.name, data, "learner", {}))
+            try:
+                with self._lock:
+                    self.conn.send((topic.name, data, "learner", {}))
+            except OSError as exc:  # the child is gone (BrokenPipeError): the next step raises
+                self.error = self.error or f"the sim process ended without a word ({exc!r})"
+                self.failed.set()
 
         return send
 
