@@ -10,8 +10,10 @@ the two transports: what the learner publishes on POLICY and STATS goes to the c
 child publishes goes to the parent's transport (the learner's ROLLOUT, and whatever the
 parent's sinks record), never back the other way. Like a services run, the checkpoint holds
 the learner's part only (the envs start afresh on a resume), and a run is not a function of
-its seed (the lag depends on timing). For HRL runs with a programmed commander (its counters
-and the Mixing Board's weights live in the child).
+its seed (the lag depends on timing). At its end the child sends its counters and its
+commander's state (the backend's counters and cache, the Mixing Board's weights and
+interventions), which the parent's local copies take over for the run's summary and its
+evaluation. An LLM backend is loaded in both processes (the parent's for evaluation).
 """
 
 from __future__ import annotations
@@ -35,14 +37,6 @@ _BY_NAME = {t.name: t for t in topics.TOPICS}
 _STOP, _DONE, _ERROR = "__stop__", "__done__", "__error__"
 
 
-def check_supported(cfg: TrainConfig) -> None:
-    """ValueError unless ``cfg`` can run its sim in a child process."""
-    if cfg.mode != "hrl":
-        raise ValueError("--overlap process: HRL runs only (the Mixing Board's weights would "
-                         "live in the child, where evaluation cannot read them)")  # fmt: skip
-    if cfg.commander.backend not in ("oracle", "random", "scripted"):
-        raise ValueError("--overlap process: a programmed commander only (an LLM's counters "
-                         f"would live in the child), not {cfg.commander.backend!r}")  # fmt: skip
 
 
 class _PipeSink:
@@ -91,11 +85,10 @@ def _child_main(cfg: TrainConfig, conn, wanted: set[str]) -> None:
         while not stop.is_set():
             if sim.wait_ready(stop, 0.1):
                 sim.step()
-        final = {
+        final = {  # what the run's summary reads: counters, the board, the backend's state
             "controller": dict(sim.worker.controller.counters),
             "sim": dict(sim.counters),
-            "commander": dict(commander.commander.counters) if commander.commander else {},
-            "driver": dict(commander.counters),
+            "commander": commander.state_dict(),
         }
         with lock:
             conn.send((_DONE, final))
@@ -113,7 +106,6 @@ class SimProcess:
     its first policy. :attr:`failed` is set when the child dies or raises."""
 
     def __init__(self, cfg: TrainConfig, transport: LocalTransport):
-        check_supported(cfg)
         self.transport = transport
         wanted = {t.name for t in topics.TOPICS if t not in TO_CHILD and transport.wants(t)}
         wanted.add(topics.ROLLOUT.name)
@@ -128,7 +120,8 @@ class SimProcess:
         self.error: str | None = None
         self.done = threading.Event()
         self.final: dict = {}
-        """The child's counters at its end (its options controller, sim driver, commander)."""
+        """The child's state at its end: its options controller's and sim driver's counters,
+        and its commander driver's ``state_dict`` (counters, the backend's, the board's)."""
         for topic in TO_CHILD:
             transport.subscribe(topic, self._forwarder(topic))
         self._reader = threading.Thread(target=self._read, name="from-sim", daemon=True)

@@ -145,9 +145,10 @@ class Trainer:
             final = self.process.final
             self.sim.worker.controller.counters.update(final.get("controller", {}))
             self.sim.counters.update(final.get("sim", {}))
-            self.commander_driver.counters.update(final.get("driver", {}))
-            if self.commander is not None:
-                self.commander.counters.update(final.get("commander", {}))
+            if "commander" in final:
+                self.commander_driver.load_state_dict(final["commander"])
+            if self.board is not None:
+                self.sim.worker.set_weights(np.asarray(self.board.weights))
             return
         self._join()
         self._collecting = None
@@ -202,6 +203,9 @@ def build_trainer(cfg: TrainConfig, spec: WorldSpec | None = None, *, sinks=(),
     learner = LearnerDriver(spec, cfg, transport, run_dir=run_dir, tensorboard=tensorboard)
     process = None
     if in_child:
+        if backend is not None:
+            raise ValueError("overlap='process' builds its commander in the child from the "
+                             "config: a backend object cannot be passed")  # fmt: skip
         connect(transport, learner=learner)
         connect(local, sims=[sim], commander=commander)
         process = SimProcess(cfg, transport)  # before the learner publishes its first policy

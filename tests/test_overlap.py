@@ -108,15 +108,28 @@ def test_a_sim_process_that_dies_is_an_error_in_the_caller(tmp_path) -> None:
     assert not tr.process.proc.is_alive()
 
 
-@pytest.mark.parametrize(("name", "overrides", "match"), [
-    ("mixing_scripted", {}, "HRL runs only"),
-    ("hrl_oracle", {"backend": "hf"}, "programmed commander"),
-])  # fmt: skip
-def test_what_a_sim_process_cannot_run_is_refused(tmp_path, name, overrides, match) -> None:
-    cfg = small(name, tmp_path)
-    for k, v in overrides.items():
-        setattr(cfg.commander, k, v)
-    with pytest.raises(ValueError, match=match):
-        build_trainer(cfg, overlap="process")
+def test_a_mixing_run_in_a_sim_process_hands_back_its_board(tmp_path) -> None:
+    """The Mixing Board decides in the child (its commander); at the end the parent's board
+    takes over its state, so the run's interventions and the weights in force are the child's
+    (what `bench train` reports and evaluation applies)."""
+    import dataclasses
+
+    cfg = small("mixing_scripted", tmp_path)
+    # a trigger that fires every few updates (the thresholds every run passes)
+    cfg.mixing = dataclasses.replace(cfg.mixing, min_history=2, plateau_window=1, cooldown=2,
+                                     z_sigma=-100.0)  # fmt: skip
+    tr = train(cfg, progress=False, max_updates=10, overlap="process")
+    assert tr.process is not None and tr.process.proc.exitcode == 0
+    assert tr.board.counters["interventions"] >= 1 and tr.board.memory
+    assert list(tr.sim.worker.planner.weights) == pytest.approx(list(tr.board.weights))
+
+
+def test_what_a_sim_process_cannot_take_is_refused(tmp_path) -> None:
+    from dagcraft.services.commander.core import OracleBackend
+    from dagcraft.world import load_world
+
+    with pytest.raises(ValueError, match="backend object"):
+        build_trainer(small("hrl_oracle", tmp_path), overlap="process",
+                      backend=OracleBackend(load_world()))  # fmt: skip
     with pytest.raises(ValueError, match="overlap must be"):
         build_trainer(small("hrl_oracle", tmp_path / "x"), overlap="fork")
