@@ -212,7 +212,7 @@ def _train_args(p: argparse.ArgumentParser) -> None:
                    choices=["thread", "process"],
                    help="collect the next rollout during the update (policy lag 1, a core "
                         "each, as the services run): in a thread, or (`--overlap process`) "
-                        "in a child process, free of the GIL (HRL, programmed commanders); "
+                        "in a child process, free of the GIL; "
                         "figures in docs/benchmarks.md")  # fmt: skip
     _set_arg(p)
     _tensorboard_arg(p)
