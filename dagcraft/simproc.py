@@ -37,8 +37,6 @@ _BY_NAME = {t.name: t for t in topics.TOPICS}
 _STOP, _DONE, _ERROR = "__stop__", "__done__", "__error__"
 
 
-
-
 class _PipeSink:
     """A sink of the child's transport: every message on a topic the parent wants goes up."""
 
