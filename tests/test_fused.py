@@ -160,24 +160,27 @@ def test_fused_and_compile_together_are_refused():
         MAPPOLearner(THESIS, PPOConfig(fused=True, compile=True))
 
 
-def test_the_written_out_clip_and_adam_are_torchs_bit_for_bit():
-    """On the flat buffer the clip and the Adam step are written out (no optimizer Python per
-    minibatch): from the same start and gradients, the same parameters and moments as
-    ``clip_grad_norm_`` + ``torch.optim.Adam.step``, with gradients clipped and not."""
+@pytest.mark.parametrize("fused", [False, True], ids=["12 tensors", "flat"])
+def test_the_written_out_clip_and_adam_are_torchs_bit_for_bit(fused):
+    """The clip and the Adam step are written out (no optimizer Python per minibatch), on the
+    12 parameter tensors or, fused, on the flat buffer: from the same start and gradients, the
+    same parameters and moments as ``clip_grad_norm_`` + ``torch.optim.Adam.step``, with
+    gradients clipped and not."""
     from torch import nn
 
-    ppo = PPOConfig(fused=True)
+    ppo = PPOConfig(fused=fused)
     ours = MAPPOLearner(THESIS, ppo, seed=0)
     ref = copy.deepcopy(ours)
+    tensors = lambda learner: learner.optimizer.param_groups[0]["params"]  # noqa: E731
     torch.manual_seed(1)
     for it in range(6):
-        g = torch.randn_like(ours._flat) * (10.0 if it % 2 else 0.01)  # over and under the clip
-        ours._flat.grad.copy_(g)
-        ref._flat.grad.copy_(g)
-        ours._clip_and_step_flat()
-        nn.utils.clip_grad_norm_([ref._flat], ppo.max_grad_norm)
+        for a, b in zip(tensors(ours), tensors(ref), strict=True):
+            g = torch.randn_like(a) * (10.0 if it % 2 else 0.01)  # over and under the clip
+            a.grad, b.grad = g.clone(), g.clone()
+        ours._clip_and_step()
+        nn.utils.clip_grad_norm_(tensors(ref), ppo.max_grad_norm, foreach=False)
         ref.optimizer.step()
-        assert torch.equal(ours._flat, ref._flat), it
-        for key in ("step", "exp_avg", "exp_avg_sq"):
-            assert torch.equal(ours.optimizer.state[ours._flat][key],
-                               ref.optimizer.state[ref._flat][key]), (it, key)  # fmt: skip
+        for a, b in zip(tensors(ours), tensors(ref), strict=True):
+            assert torch.equal(a, b), it
+            for key in ("step", "exp_avg", "exp_avg_sq"):
+                assert torch.equal(ours.optimizer.state[a][key], ref.optimizer.state[b][key])

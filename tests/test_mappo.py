@@ -110,16 +110,17 @@ def test_target_kl_guard_stops_after_the_first_epoch():
 
 
 class StepCounter:
-    """Counts the optimizer steps an update takes (one per applied minibatch)."""
+    """Counts the optimizer steps an update takes (one per applied minibatch): the learner's
+    clip + Adam step (written out for the for-loop Adam, torch's otherwise)."""
 
     def __init__(self, learner: MAPPOLearner):
-        self.n, step = 0, learner.optimizer.step
+        self.n, step = 0, learner._clip_and_step
 
         def counted(*args, **kwargs):
             self.n += 1
             return step(*args, **kwargs)
 
-        learner.optimizer.step = counted
+        learner._clip_and_step = counted
 
 
 def scripted_kl(monkeypatch, values):

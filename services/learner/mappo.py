@@ -254,14 +254,10 @@ class MAPPOLearner:
                 pg_l, v_l, ent = mb_pg, mb_v, mb_ent  # the losses of the last step taken
                 if self._flat is None:
                     self.optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm,
-                                             foreach=self._clip_foreach)  # fmt: skip
-                    self.optimizer.step()
                 else:  # the gradients accumulate into the flat buffer's views
                     self._flat.grad.zero_()
-                    loss.backward()
-                    self._clip_and_step_flat()
+                loss.backward()
+                self._clip_and_step()
             kls.extend(epoch_kls)
             epochs_run += 1  # an epoch the minibatch guard ended counts as run
             if early_stop:
@@ -330,34 +326,43 @@ class MAPPOLearner:
         return loss, pg_l, v_l, ent, ratio, logratio
 
     @torch.no_grad()
-    def _clip_and_step_flat(self) -> None:
-        """``clip_grad_norm_`` then ``Adam.step`` on the one flat tensor, written out: the same
-        arithmetic as torch's for one tensor (its for-loop Adam, non-capturable, the state in
-        ``self.optimizer``, so checkpoints are unchanged), without the ~0.4 ms of Python a
-        minibatch those two calls cost at this size. ``ppo.adam`` foreach/fused use torch's."""
-        flat, grad = self._flat, self._flat.grad
-        norm = torch.linalg.vector_norm(grad, 2.0)
-        grad.mul_(torch.clamp(self.cfg.max_grad_norm / (norm + 1e-6), max=1.0))
-        if self.cfg.adam != "for_loop":
+    def _clip_and_step(self) -> None:
+        """``clip_grad_norm_`` then ``Adam.step``, written out for torch's for-loop Adam (the
+        default): the same arithmetic as torch's (non-foreach clip, non-capturable Adam, the
+        state in ``self.optimizer``, so checkpoints are unchanged; tested bit for bit), without
+        the ~0.4-1 ms of Python a minibatch those two calls cost at these sizes. With
+        ``ppo.fused`` the one tensor is the flat buffer. ``ppo.adam`` foreach/fused call
+        torch's."""
+        cfg = self.cfg
+        params = self.optimizer.param_groups[0]["params"]
+        if cfg.adam != "for_loop":
+            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=self._clip_foreach)
             self.optimizer.step()
             return
+        grads = [p.grad for p in params]
+        norms = [torch.linalg.vector_norm(g, 2.0) for g in grads]
+        total = torch.linalg.vector_norm(torch.stack(norms), 2.0)
+        coef = torch.clamp(cfg.max_grad_norm / (total + 1e-6), max=1.0)
+        for g in grads:
+            g.mul_(coef)
         group = self.optimizer.param_groups[0]
-        state = self.optimizer.state[flat]
-        if not state:  # torch's lazy initialization, as Adam._init_group does it
-            state["step"] = torch.tensor(0.0)
-            state["exp_avg"] = torch.zeros_like(flat, memory_format=torch.preserve_format)
-            state["exp_avg_sq"] = torch.zeros_like(flat, memory_format=torch.preserve_format)
         beta1, beta2 = group["betas"]
         lr, eps = group["lr"], group["eps"]
-        step_t, exp_avg, exp_avg_sq = state["step"], state["exp_avg"], state["exp_avg_sq"]
-        step_t += 1
-        exp_avg.lerp_(grad, 1 - beta1)
-        exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-        step = step_t.item()
-        step_size = lr / (1 - beta1**step)
-        bias_correction2_sqrt = (1 - beta2**step) ** 0.5
-        denom = (exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(eps)
-        flat.addcdiv_(exp_avg, denom, value=-step_size)
+        for p, grad in zip(params, grads, strict=True):
+            state = self.optimizer.state[p]
+            if not state:  # torch's lazy initialization, as Adam._init_group does it
+                state["step"] = torch.tensor(0.0)
+                state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+            step_t, exp_avg, exp_avg_sq = state["step"], state["exp_avg"], state["exp_avg_sq"]
+            step_t += 1
+            exp_avg.lerp_(grad, 1 - beta1)
+            exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+            step = step_t.item()
+            step_size = lr / (1 - beta1**step)
+            bias_correction2_sqrt = (1 - beta2**step) ** 0.5
+            denom = (exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(eps)
+            p.addcdiv_(exp_avg, denom, value=-step_size)
 
     def _policy(self, m_obs: torch.Tensor, m_act: torch.Tensor):
         """The taken actions' log-probabilities and the policy's entropy, per (row, agent).
