@@ -164,22 +164,18 @@ class _FusedMLP(torch.autograd.Function):
         hs, ws = ctx.saved_tensors[:n], ctx.saved_tensors[n:]
         dtype = hs[0].dtype
         grads: list[torch.Tensor] = []  # bias n-1, weight n-1, bias n-2, ...
-        g = grad.to(dtype)  # the gradient of layer i's output (before its activation)
+        # the gradient of layer i's output (before its activation) as (rows, out); a transposed
+        # output's is a view of its (out, rows) gradient
+        g = grad.to(dtype)
+        g = g.t() if ctx.transposed else g.reshape(-1, g.shape[-1])
         for i in range(n - 1, -1, -1):
-            if ctx.transposed and i == n - 1:  # (out, rows)
-                grads += [g.sum(1).float(), g.mm(hs[i]).float()]
-                g = g.t().mm(ws[i])
-            else:
-                g = g.reshape(-1, g.shape[-1])
-                # sum(dtype=float32) would first copy g to fp32 (~1 ms here); bf16's sum
-                # accumulates in fp32 and rounds once, as autocast's bias gradient does
-                grads += [g.sum(0).float(), g.t().mm(hs[i]).float()]
-                if i == 0:
-                    break
-                g = g.mm(ws[i])
+            # sum(dtype=float32) would first copy g to fp32 (~1 ms here); bf16's sum
+            # accumulates in fp32 and rounds once, as autocast's bias gradient does
+            grads += [g.sum(0).float(), g.t().mm(hs[i]).float()]
             if i == 0:
                 break
-            # through layer i-1's activation, from its saved output hs[i]
+            # back through layer i-1's activation, from its saved output hs[i]
+            g = g.mm(ws[i])
             if ctx.act == "tanh":
                 g = torch.ops.aten.tanh_backward(g, hs[i])
             else:

@@ -18,18 +18,13 @@ from dagcraft.services.learner.mappo import MAPPOLearner, adam_state_for
 from dagcraft.services.sim.worker import SimWorker
 from dagcraft.world import load_world
 
-pytestmark = pytest.mark.skipif(not fused_available(), reason="torch without MKLDNN")
+pytestmark = [
+    pytest.mark.skipif(not fused_available(), reason="torch without MKLDNN"),
+    pytest.mark.usefixtures("one_torch_thread"),
+]
 
 THESIS = load_world()
 K3 = load_world("worlds/suite/gen-k3-d4-t0.yaml")
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def small_cfg(**ppo) -> TrainConfig:

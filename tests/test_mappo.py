@@ -27,13 +27,7 @@ COMMANDER = Commander(SPEC, OracleBackend(SPEC))
 N_ENVS, N_STEPS = 8, 24
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Tiny networks: threads only add overhead (the trainer sets ppo.torch_threads itself)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def small_cfg(**ppo) -> TrainConfig:
