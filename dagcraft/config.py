@@ -292,7 +292,8 @@ class CommanderConfig:
     scaffold: str = "off"
     """hf: write the reasoning fields as the fine-tuning data's checklists (docs/finetune.md,
     "Scaffolded decoding"): 'named' (the data's ``named`` dag_check) or 'plan' (``plan``: the
-    allocation trace follows, and each agent's option is the one its trace gave), 'off'. The
+    allocation trace follows, and each agent's option is the one its trace gave) or 'walk'
+    (``walk``: the goal's needs, one flag per item, before that trace), 'off'. The
     names (items, needs, options, agents, weight keys) come from the world and the report, in
     order; every count, status, take and logit is the model's choice, and each weights number
     is the logit its own line chose. For an adapter trained on those replies; a model that
@@ -409,8 +410,8 @@ class TrainConfig:
              "must be 'previous' or 'oracle'"),
             (self.commander.constrain in ("names", "feasible"), "commander.constrain",
              "must be 'names' or 'feasible'"),
-            (self.commander.scaffold in ("off", "named", "plan"), "commander.scaffold",
-             f"must be 'off', 'named' or 'plan', got {self.commander.scaffold!r}"),
+            (self.commander.scaffold in ("off", "named", "plan", "walk"), "commander.scaffold",
+             f"must be 'off', 'named', 'plan' or 'walk', got {self.commander.scaffold!r}"),
             (self.commander.scaffold_needs in ("choose", "copy"), "commander.scaffold_needs",
              f"must be 'choose' or 'copy', got {self.commander.scaffold_needs!r}"),
             (self.commander.weights_check or not self.commander.weights_check_status,

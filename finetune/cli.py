@@ -94,7 +94,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="comma list of decoding modes: constrained, greedy, feasible "
                         "(constrained to the DAG's options, the commander's constrain: feasible), "
                         "scaffold (constrained, the reasoning written as the data's checklists: "
-                        "the commander's scaffold: named|plan), scripted (the labellers' own replies: no model)")  # fmt: skip
+                        "the commander's scaffold: named|plan|walk), scripted (the labellers' own replies: no model)")  # fmt: skip
     q.add_argument("--scaffold-needs", choices=("choose", "copy"), default="choose",
                    help="scaffold mode: each need's count chosen (default) or copied from the "
                         "item's own line (the commander's scaffold_needs)")  # fmt: skip

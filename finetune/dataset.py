@@ -56,7 +56,7 @@ from dagcraft.services.commander.scaffolds import (
 from dagcraft.world import WorldSpec, load_world
 
 TRIGGER_NAMES = {Trigger.NONE: "working", Trigger.SUCCESS: "finished", Trigger.STALE: "stale"}
-DAG_CHECKS = ("named", "checklist", "inventory", "feasible", "plan")
+DAG_CHECKS = ("named", "checklist", "inventory", "feasible", "plan", "walk")
 
 
 @dataclass
@@ -89,7 +89,10 @@ class DatasetConfig:
     ``inventory``; reached 94.2% with ``checklist`` and 100% with ``named`` (docs/finetune.md).
     ``plan`` is ``named`` followed by the oracle's allocation written step by step
     (``scaffolds.plan_steps``): across worlds a model that reads the checklist right still has to
-    allocate, and ``named`` goes from the feasible list straight to the options."""
+    allocate, and ``named`` goes from the feasible list straight to the options. ``walk`` is
+    ``plan`` with the walk back from the goal before it (``scaffolds.walk_steps``: which items
+    the goal still needs, one flag per item, the plan's ``not needed`` repeating it) and each
+    leftover agent's line listing the subtasks it may join."""
 
     def validate(self) -> None:
         checks = [
@@ -169,10 +172,10 @@ def phases(spec: WorldSpec) -> dict[int, list[int]]:
 def dag_check_text(spec: WorldSpec, bits: int, style: str = "named") -> str:
     """The reply's reasoning for the inventory ``bits`` (``DatasetConfig.dag_check``), ending
     with the options the DAG allows now, in topological order (``plan``: then the oracle's
-    allocation). ``named`` and ``plan`` are the hf scaffold's steps answered with the truth
+    allocation; ``walk``: the goal's needs, then the allocation). ``named``, ``plan`` and ``walk`` are the hf scaffold's steps answered with the truth
     (``scaffolds.checklist_steps``, ``plan_steps``): the label and the scaffold are one form."""
-    if style in ("named", "plan"):
-        steps = checklist_steps(checklist(spec, plan=style == "plan"),
+    if style in ("named", "plan", "walk"):
+        steps = checklist_steps(checklist(spec, plan=style == "plan", walk=style == "walk"),
                                 truth=checklist_truth(spec, bits))  # fmt: skip
         return drive_steps(steps)[0]
     order = [spec.subtask_by_name[n] for n in spec.topo_order]

@@ -361,7 +361,7 @@ def score_model(model, tok, spec: WorldSpec | None, records: Sequence[dict], tra
     ``text_tokens``: the constrained free-text budget per reasoning key (default
     :data:`TEXT_TOKENS`, across worlds :data:`TEXT_TOKENS_WORLDS`); ``max_new_tokens``: the
     greedy replies' (default :data:`GREEDY_TOKENS`); ``scaffold_style``: the ``scaffold`` mode's
-    (``named`` or ``plan``, the dag_check style the model was trained on); ``scaffold_needs``:
+    (``named``, ``plan`` or ``walk``, the dag_check style the model was trained on); ``scaffold_needs``:
     its need counts (``commander.scaffold_needs``)."""
     from tqdm import tqdm
 
@@ -573,7 +573,7 @@ def evaluate(*, adapter: str | Path | None = None, base: str | None = None,
     cfg = meta.get("config") or {}
     train_data = default_data_dir(meta)
     style = cfg.get("dataset_dag_check") or "named"
-    scaffold_style = "plan" if style == "plan" else "named"
+    scaffold_style = style if style in ("plan", "walk") else "named"
     if weights_dag is None:  # an adapter trained before the setting saw the report alone
         weights_dag = bool(cfg.get("dataset_weights_dag", not meta))
     spec: WorldSpec | None = None

@@ -53,7 +53,7 @@ CHECKLIST, WCHECK, STATUSES, PLANNED = "checklist", "wcheck", "statuses", "plann
 """Fields the hf decoder writes as a scaffold (``commander.scaffold``; ``scaffolds.py``):
 reasoning (to a schema-driven server a plain string) and an option the plan trace chose (a
 choice)."""
-SCAFFOLDS = ("off", "named", "plan")
+SCAFFOLDS = ("off", "named", "plan", "walk")
 
 
 class BackendError(RuntimeError):
@@ -113,7 +113,8 @@ def assignment_format(spec: WorldSpec, *, reflection: bool, bits: int | None = N
                       scaffold: str = "off", copy_needs: bool = False) -> ReplyFormat:  # fmt: skip
     """The assignment reply; with ``bits`` the choices are only the DAG-feasible options; with
     ``scaffold`` ``named`` the dag_check is the world's checklist (hf: names fixed, counts
-    chosen), with ``plan`` the allocation trace follows and the options are the trace's."""
+    chosen), with ``plan`` the allocation trace follows and the options are the trace's, with
+    ``walk`` the goal's needs come before that trace."""
     if scaffold not in SCAFFOLDS:
         raise ValueError(f"scaffold must be one of {', '.join(SCAFFOLDS)}, got {scaffold!r}")
     fields = []
@@ -122,9 +123,10 @@ def assignment_format(spec: WorldSpec, *, reflection: bool, bits: int | None = N
             names = tuple(
                 o.name for o in spec.options if bits is None or spec.option_feasible(o.index, bits)
             )
-            fields.append((key, PLANNED if scaffold == "plan" else CHOICE, names))
+            fields.append((key, PLANNED if scaffold in ("plan", "walk") else CHOICE, names))
         elif scaffold != "off" and key == prompts.DAG_CHECK:
-            check = checklist(spec, plan=scaffold == "plan", copy_needs=copy_needs)
+            check = checklist(spec, plan=scaffold == "plan", walk=scaffold == "walk",
+                              copy_needs=copy_needs)  # fmt: skip
             fields.append((key, CHECKLIST, (check,)))
         else:
             fields.append((key, TEXT, ()))
@@ -158,7 +160,7 @@ class LLMSettings:
     fallback: str = "previous"  # "previous" | "oracle"
     repair: bool = True
     constrain: str = "names"  # "names" | "feasible" (hf/ollama/openai schema choices)
-    scaffold: str = "off"  # hf: "named" | "plan": the reasoning as the data's checklists
+    scaffold: str = "off"  # hf: "named" | "plan" | "walk": the reasoning as the data's checklists
     weights_dag: bool = True  # a weight query's chat starts with the DAG's system turn
     weights_check: bool = False  # a weights reply starts with the facts checklist (dag_check)
     weights_check_status: bool = False  # ... with each target's verdict after its facts

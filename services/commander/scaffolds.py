@@ -21,6 +21,7 @@ CHECK_COUNTS = (" 0", " 1")
 CHECK_VERDICTS = (" blocked", " ready")
 WEIGHT_STATUSES = (" trap", " locked", " mastered", " ready", " opening")
 WEIGHT_LOGITS = (" -3", " 0", " 1", " 3")
+FLAGS = (" 0", " 1")  # yes / no facts: the walk's needed flags, the weights checklist's
 
 
 def _choice(choices: tuple[str, ...], answer: str | None = None):
@@ -41,6 +42,13 @@ class Checklist:
     copy_needs: bool = False
     """Each need's count is the count this checklist gave that item above (the bookkeeping of
     the model's own counts, as the plan's free agents are), not a second choice."""
+    walk: bool = False
+    """Between the checklist and the plan, the walk back from the goal (:func:`walk_steps`):
+    which items the goal still needs, one flag per item; the plan's ``not needed`` / ``by``
+    then repeats that flag, and each leftover agent's line lists the subtasks it may join."""
+    goal: tuple[str, ...] = ()
+    """The goal's items (the walk's roots); empty: every item is a root (a world without a
+    terminal subtask, as ``WorldSpec.still_needed``)."""
 
 
 def checklist_items(spec) -> tuple[tuple, ...]:
@@ -52,9 +60,12 @@ def checklist_items(spec) -> tuple[tuple, ...]:
     )
 
 
-def checklist(spec, *, plan: bool = False, copy_needs: bool = False) -> Checklist:
-    return Checklist(checklist_items(spec), spec.n_agents, spec.idle_option, plan=plan,
-                     copy_needs=copy_needs)  # fmt: skip
+def checklist(spec, *, plan: bool = False, copy_needs: bool = False,
+              walk: bool = False) -> Checklist:  # fmt: skip
+    """The checklist of ``spec``; ``walk`` implies ``plan``."""
+    goal = tuple(spec.subtask_by_name[g].produces for g in spec.goal_subtasks)
+    return Checklist(checklist_items(spec), spec.n_agents, spec.idle_option, plan=plan or walk,
+                     copy_needs=copy_needs, walk=walk, goal=goal)  # fmt: skip
 
 
 def checklist_truth(spec, bits: int) -> tuple[frozenset[str], frozenset[str]]:
@@ -106,13 +117,54 @@ def checklist_steps(check: Checklist, copies: dict[str, str] | None = None,
             ready.append(option)
             yield ("lit", f" {option}")
     yield ("lit", f". Feasible: {', '.join(ready) or 'none (all done)'}.")
+    needed = None if truth is None else truth[1]
+    flags = (yield from walk_steps(check, counts, needed)) if check.walk else None
     if check.plan:
-        yield from plan_steps(check, ready, {} if copies is None else copies,
-                              needed=None if truth is None else truth[1])  # fmt: skip
+        yield from plan_steps(check, ready, {} if copies is None else copies, needed=needed,
+                              flags=flags)  # fmt: skip
+
+
+def walk_steps(check: Checklist, counts: dict[str, str], needed: frozenset[str] | None = None):
+    """The walk back from the goal (``check.walk``), one line per item in reverse topological
+    order (the goal's side first), returning each item's flag (`` 1``: the goal still needs it):
+
+        Needed: gold 0 goal -> 1; enemy 0 for gold 1 -> 1; ...; bridge 1 had; wood 0 for
+        pickaxe 0 bridge 0 -> 0.
+
+    Each item's count is the checklist's (a literal: the model's own read above); a had item
+    is not needed (``had``); a missing one is needed when it is the goal's or when an item that
+    needs it is (its users' flags are literals: the model's own flags, above it). So each flag
+    is the one choice of its line, an OR of what the line shows (``WorldSpec.still_needed``
+    written out). ``needed`` (the options the goal still needs) answers it as the oracle does."""
+    option = {item: opt for item, _, opt, *_ in check.items}
+    users: dict[str, list[str]] = {item: [] for item, *_ in check.items}
+    for item, needs, *_ in check.items:
+        for n in needs:
+            users[n].append(item)
+    roots = set(check.goal) or set(users)
+    flags: dict[str, str] = {}
+    yield ("lit", " Needed:")
+    for i, (item, *_) in enumerate(reversed(check.items)):
+        yield ("lit", ("; " if i else " ") + item + counts[item])
+        if counts[item] == " 1":
+            flags[item] = FLAGS[0]
+            yield ("lit", " had")
+            continue
+        if item in roots:
+            yield ("lit", " goal ->")
+        else:
+            told = "".join(f" {u}{flags[u]}" for u in users[item]) or " none"
+            yield ("lit", f" for{told} ->")
+        flags[item] = yield _choice(
+            FLAGS, None if needed is None else FLAGS[option[item] in needed]
+        )
+    yield ("lit", ".")
+    return flags
 
 
 def plan_steps(check: Checklist, ready: Sequence[str], copies: dict[str, str],
-               needed: frozenset[str] | None = None):  # fmt: skip
+               needed: frozenset[str] | None = None,
+               flags: dict[str, str] | None = None):  # fmt: skip
     """The allocation trace over the options marked ready, in order, then the agents left
     over (the oracle's allocation, ``oracle.oracle_plan``, written out):
 
@@ -128,8 +180,13 @@ def plan_steps(check: Checklist, ready: Sequence[str], copies: dict[str, str],
     The agents' options go to ``copies`` (``agent_<i>_option``). ``needed`` (the options the
     goal still needs) answers each choice as the oracle does: a needed option takes its agents
     whenever enough are free, a leftover agent joins the first subtask taken that it is
-    responsible for."""
+    responsible for.
+
+    With ``flags`` (the walk's, :func:`walk_steps`) ``not needed`` / ``by`` is a literal, the
+    walk's flag for that option's item, and a leftover agent's line lists the subtasks taken
+    that it may join: ``Rest: 1 may join MINE_IRON, CRAFT_SWORD -> MINE_IRON.`` (or ``idle``)."""
     who = {opt: (agents, req) for _, _, opt, agents, req in check.items}
+    item_of = {opt: item for item, _, opt, *_ in check.items}
     free = list(range(check.n_agents))
     taken: list[str] = []
     assign: dict[int, str] = {}
@@ -141,7 +198,12 @@ def plan_steps(check: Checklist, ready: Sequence[str], copies: dict[str, str],
             break
         yield ("lit", f"{sep}{opt}")
         step = (" not needed", " by")
-        if (yield _choice(step, None if needed is None else step[opt in needed])) == step[0]:
+        if flags is not None:
+            said = step[flags[item_of[opt]] == FLAGS[1]]
+            yield ("lit", said)
+        else:
+            said = yield _choice(step, None if needed is None else step[opt in needed])
+        if said == step[0]:
             continue
         agents, req = who[opt]
         eligible = [a for a in agents if a in free]
@@ -161,9 +223,16 @@ def plan_steps(check: Checklist, ready: Sequence[str], copies: dict[str, str],
     for i, a in enumerate(free):
         yield ("lit", f" Rest: {a}" if i == 0 else f" {a}")  # the choice before ended with ";"
         end = "." if i == len(free) - 1 else ";"
-        options = (*(f" joins {o}{end}" for o in taken if a in who[o][0]), f" idle{end}")
+        mine = [o for o in taken if a in who[o][0]]
+        if flags is not None:  # the walk's form: the subtasks it may join, then its pick
+            if mine:
+                yield ("lit", f" may join {', '.join(mine)} ->")
+            options = (*(f" {o}{end}" for o in mine), f" idle{end}")
+        else:
+            options = (*(f" joins {o}{end}" for o in mine), f" idle{end}")
         chosen = yield _choice(options, None if needed is None else options[0])
-        assign[a] = chosen.split()[-1][:-1] if chosen.startswith(" joins") else check.idle
+        name = chosen.split()[-1][:-1]
+        assign[a] = check.idle if name == "idle" else name
     for a in range(check.n_agents):
         copies[f"agent_{a}_option"] = assign.get(a, check.idle)
 
@@ -208,8 +277,6 @@ def statuses_steps(keys: Sequence[str], numbers: dict[str, str],
 
 
 # ---- the weights checklist (``commander.weights_check``) ----------------------------------------
-
-FLAGS = (" 0", " 1")
 
 
 @dataclass(frozen=True)
