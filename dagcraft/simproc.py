@@ -51,7 +51,7 @@ class _PipeSink:
             self.conn.send((topic.name, data, sender, parts))
 
 
-def _child_main(cfg: TrainConfig, conn, wanted: set[str]) -> None:
+def _child_main(cfg: TrainConfig, conn) -> None:
     import torch
 
     from dagcraft.services.commander.driver import CommanderDriver
@@ -64,11 +64,16 @@ def _child_main(cfg: TrainConfig, conn, wanted: set[str]) -> None:
     try:
         torch.set_num_threads(1)
         spec = load_world(cfg.world)
+        wanted: set[str] = set()  # the parent's first message (SimProcess.attach)
         transport = LocalTransport(spec, cfg.name, sinks=[_PipeSink(conn, lock, wanted)])
         sim = SimDriver(spec, cfg, transport, max_policy_lag=1)
         commander = CommanderDriver(spec, cfg, transport, inline=True)
         connect(transport, sims=[sim], commander=commander)
         stop = threading.Event()
+        first = conn.recv()
+        if first == _STOP:
+            return
+        wanted.update(first)
 
         def read() -> None:  # the parent's messages, into this process's transport
             while True:
@@ -99,20 +104,20 @@ def _child_main(cfg: TrainConfig, conn, wanted: set[str]) -> None:
 
 
 class SimProcess:
-    """The parent's end: starts the child, forwards POLICY and STATS to it, and publishes what
-    it sends on ``transport`` (from a reader thread). Create it before the learner publishes
-    its first policy. :attr:`failed` is set when the child dies or raises."""
+    """The parent's end: starts the child (a fresh interpreter: its imports take about a
+    second, so start it first and build the rest meanwhile), then, on :meth:`attach`, forwards
+    POLICY and STATS to it and publishes what it sends on the parent's transport (from a reader
+    thread). Attach before the learner publishes its first policy. :attr:`failed` is set when
+    the child dies or raises."""
 
-    def __init__(self, cfg: TrainConfig, transport: LocalTransport):
-        self.transport = transport
-        wanted = {t.name for t in topics.TOPICS if t not in TO_CHILD and transport.wants(t)}
-        wanted.add(topics.ROLLOUT.name)
+    def __init__(self, cfg: TrainConfig):
         ctx = mp.get_context("spawn")  # a clean interpreter: no forked OpenMP or torch state
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_child_main, args=(cfg, child, wanted), daemon=True,
+        self.proc = ctx.Process(target=_child_main, args=(cfg, child), daemon=True,
                                 name="dagcraft-sim-0")  # fmt: skip
         self.proc.start()
         child.close()
+        self.transport: LocalTransport | None = None
         self._lock = threading.Lock()
         self.failed = threading.Event()
         self.error: str | None = None
@@ -120,6 +125,20 @@ class SimProcess:
         self.final: dict = {}
         """The child's state at its end: its options controller's and sim driver's counters,
         and its commander driver's ``state_dict`` (counters, the backend's, the board's)."""
+        self._reader: threading.Thread | None = None
+
+    def attach(self, transport: LocalTransport) -> None:
+        """Join the child to ``transport``, whose learner and sinks are wired: the child is told
+        which topics anyone reads here (the learner's ROLLOUT and what the sinks record)."""
+        self.transport = transport
+        wanted = {t.name for t in topics.TOPICS if t not in TO_CHILD and transport.wants(t)}
+        wanted.add(topics.ROLLOUT.name)
+        try:
+            with self._lock:
+                self.conn.send(wanted)
+        except OSError as exc:
+            self.error = f"the sim process ended before it started ({exc!r})"
+            self.failed.set()
         for topic in TO_CHILD:
             transport.subscribe(topic, self._forwarder(topic))
         self._reader = threading.Thread(target=self._read, name="from-sim", daemon=True)
@@ -167,11 +186,13 @@ class SimProcess:
         if self.proc.is_alive() and not self.failed.is_set():
             with self._lock, contextlib.suppress(BrokenPipeError, OSError):
                 self.conn.send(_STOP)
-            self.done.wait(timeout_s)
+            if self._reader is not None:  # never attached: the child stops without a word
+                self.done.wait(timeout_s)
         self.proc.join(timeout_s)
         if self.proc.is_alive():
             log.warning("the sim process did not stop in %.0f s: terminating it", timeout_s)
             self.proc.terminate()
             self.proc.join(5)
-        self._reader.join(5)
+        if self._reader is not None:
+            self._reader.join(5)
         self.conn.close()

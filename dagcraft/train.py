@@ -192,31 +192,37 @@ def build_trainer(cfg: TrainConfig, spec: WorldSpec | None = None, *, sinks=(),
     spec = spec or load_world(cfg.world)
     in_child = overlap == "process" and not deterministic
     overlap = bool(overlap) and not deterministic and not in_child
-    threads = 1 if deterministic else cfg.ppo.torch_threads
-    torch.set_num_threads(max(1, threads // 2) if overlap or in_child else threads)
-    run_dir = Path(cfg.run_dir or Path("runs") / cfg.name)
-    transport = LocalTransport(spec, cfg.name, roundtrip=deterministic, sinks=list(sinks))
-    # with a sim process, the local sim and commander are on a transport of their own
-    local = LocalTransport(spec, cfg.name) if in_child else transport
-    sim = SimDriver(spec, cfg, local, max_policy_lag=0)
-    commander = CommanderDriver(spec, cfg, local, backend=backend, inline=True)
-    learner = LearnerDriver(spec, cfg, transport, run_dir=run_dir, tensorboard=tensorboard)
-    process = None
-    if in_child:
-        if backend is not None:
-            raise ValueError("overlap='process' builds its commander in the child from the "
-                             "config: a backend object cannot be passed")  # fmt: skip
-        connect(transport, learner=learner)
-        connect(local, sims=[sim], commander=commander)
-        process = SimProcess(cfg, transport)  # before the learner publishes its first policy
-    else:
-        connect(transport, sims=[sim], learner=learner, commander=commander)
-    trainer = Trainer(cfg, spec, transport, sim, learner, commander, overlap=overlap,
-                      process=process)  # fmt: skip
-    learner.extra_state = trainer.extra_state
-    state = learner.start(resume=resume)
-    if state is not None:
-        trainer.restore(state)
+    if in_child and backend is not None:
+        raise ValueError("overlap='process' builds its commander in the child from the "
+                         "config: a backend object cannot be passed")  # fmt: skip
+    # the child's interpreter starts (~1 s of imports) while the rest is built here
+    process = SimProcess(cfg) if in_child else None
+    try:
+        threads = 1 if deterministic else cfg.ppo.torch_threads
+        torch.set_num_threads(max(1, threads // 2) if overlap or in_child else threads)
+        run_dir = Path(cfg.run_dir or Path("runs") / cfg.name)
+        transport = LocalTransport(spec, cfg.name, roundtrip=deterministic, sinks=list(sinks))
+        # with a sim process, the local sim and commander are on a transport of their own
+        local = LocalTransport(spec, cfg.name) if in_child else transport
+        sim = SimDriver(spec, cfg, local, max_policy_lag=0)
+        commander = CommanderDriver(spec, cfg, local, backend=backend, inline=True)
+        learner = LearnerDriver(spec, cfg, transport, run_dir=run_dir, tensorboard=tensorboard)
+        if process is not None:
+            connect(transport, learner=learner)
+            connect(local, sims=[sim], commander=commander)
+            process.attach(transport)  # before the learner publishes its first policy
+        else:
+            connect(transport, sims=[sim], learner=learner, commander=commander)
+        trainer = Trainer(cfg, spec, transport, sim, learner, commander, overlap=overlap,
+                          process=process)  # fmt: skip
+        learner.extra_state = trainer.extra_state
+        state = learner.start(resume=resume)
+        if state is not None:
+            trainer.restore(state)
+    except BaseException:  # a child started for nothing is stopped
+        if process is not None:
+            process.close(timeout_s=5)
+        raise
     return trainer
 
 

@@ -133,3 +133,20 @@ def test_what_a_sim_process_cannot_take_is_refused(tmp_path) -> None:
                       backend=OracleBackend(load_world()))  # fmt: skip
     with pytest.raises(ValueError, match="overlap must be"):
         build_trainer(small("hrl_oracle", tmp_path / "x"), overlap="fork")
+
+
+def test_a_build_that_fails_after_the_sim_process_started_stops_it(tmp_path, monkeypatch) -> None:
+    """The child starts first (its imports overlap the parent's build); when the build then
+    fails, the child is stopped, not left running."""
+    import multiprocessing as mp
+
+    import dagcraft.train as train_mod
+
+    class Broken:
+        def __init__(self, *args, **kwargs):
+            raise RuntimeError("no learner today")
+
+    monkeypatch.setattr(train_mod, "LearnerDriver", Broken)
+    with pytest.raises(RuntimeError, match="no learner today"):
+        build_trainer(small("hrl_oracle", tmp_path), overlap="process")
+    assert not [p for p in mp.active_children() if p.name == "dagcraft-sim-0"]
