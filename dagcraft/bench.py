@@ -554,10 +554,11 @@ def summarize_seeds(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def bench_services(
-    cfg, *, max_steps: int, sim_workers: int = 1, config_path: str
+    cfg, *, max_steps: int, sim_workers: int = 1, config_path: str, bus_mode: str = "client"
 ) -> dict[str, Any]:
     """In-process vs services (OS processes over Zenoh) on the same config, one after the other
-    in one run: env-steps/s of each measured over the updates after the first two (warm-up)."""
+    in one run: env-steps/s of each measured over the updates after the first two (warm-up).
+    ``bus_mode``: the services' (``ServiceConfig.bus_mode``)."""
     import json as _json
     import tempfile
     from pathlib import Path
@@ -579,7 +580,8 @@ def bench_services(
         trainer.learner_driver.finish()
         inproc = _rate(stamps)
         svc_cfg = ServiceConfig(config=config_path, run_id="bench", run_dir=str(Path(tmp) / "services"),
-                                sim_workers=sim_workers, total_steps=max_steps)  # fmt: skip
+                                sim_workers=sim_workers, total_steps=max_steps,
+                                bus_mode=bus_mode)  # fmt: skip
         rc = up(svc_cfg)
         lines = (Path(tmp) / "services" / "stats.jsonl").read_text().splitlines()
         stats = [_json.loads(x) for x in lines]
@@ -589,6 +591,7 @@ def bench_services(
         "config": cfg.name,
         "max_steps": max_steps,
         "sim_workers": sim_workers,
+        "bus_mode": bus_mode,
         "inprocess_env_steps_per_s": round(inproc),
         "services_env_steps_per_s": round(services),
         "ratio": round(services / inproc, 3) if inproc else None,

@@ -449,6 +449,8 @@ def _bench_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=["inprocess", "services"], default="inprocess",
                    help="services: in-process vs OS processes over Zenoh, side by side")  # fmt: skip
     p.add_argument("--sim-workers", type=int, default=1)
+    p.add_argument("--bus-mode", choices=["client", "peer"], default="client",
+                   help="services: through the router (client) or directly between them (peer)")  # fmt: skip
     p.add_argument("--run-dir", type=Path, default=None)
     p.add_argument("--overlap", nargs="?", const="thread", default=False,
                    choices=["thread", "process"],
@@ -473,7 +475,7 @@ def _bench_train(args: argparse.Namespace) -> int:
         return 2
     if args.mode == "services":
         result = bench_services(base, max_steps=args.max_steps, sim_workers=args.sim_workers,
-                                config_path=str(args.config))  # fmt: skip
+                                config_path=str(args.config), bus_mode=args.bus_mode)  # fmt: skip
         _print(result, args.json)
         return 0
     runs = []

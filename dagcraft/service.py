@@ -46,6 +46,11 @@ class ServiceConfig:
     """Training config YAML shared by all services of a run."""
     connect: str = "tcp/127.0.0.1:7447"
     """Zenoh router endpoint to connect to (client mode)."""
+    bus_mode: str = "client"
+    """How a service joins the bus: 'client' (every message goes through the router) or 'peer'
+    (each service also listens on a free 127.0.0.1 port and, introduced by the router, sends
+    to the others directly: one hop instead of two; one host only). A Zenoh config file, when
+    given, decides instead."""
     run_id: str = "run"
     """Run id: the second chunk of every key; recordings go to runs/<run_id>/."""
     worker: int = 0
@@ -441,7 +446,9 @@ def open_bus(cfg: ServiceConfig, name: str) -> Bus:
     if path is not None:
         log.info("%s: opening the bus from Zenoh config %s", name, path)
         return Bus.connect(cfg.connect, name=name, config_file=path)
-    return Bus.connect(cfg.connect, mode="client", name=name)
+    if cfg.bus_mode not in ("client", "peer"):
+        raise ValueError(f"bus_mode must be 'client' or 'peer', not {cfg.bus_mode!r}")
+    return Bus.connect(cfg.connect, mode=cfg.bus_mode, name=name)
 
 
 MEMPROFILE_ENV = "DAGCRAFT_MEMPROFILE"

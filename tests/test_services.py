@@ -388,13 +388,15 @@ def _up_cmd(config: Path, run_dir: Path, total: int, workers: int, run_id: str) 
             "--sim-workers", str(workers), "--run-id", run_id]  # fmt: skip
 
 
-@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.parametrize(("workers", "bus"), [(1, "client"), (2, "client"), (2, "peer")])
 def test_dagcraft_up_runs_every_service_as_a_process(
-    small_config: Path, spec, tmp_path: Path, workers: int
+    small_config: Path, spec, tmp_path: Path, workers: int, bus: str
 ) -> None:
-    run_dir, run_id, total = tmp_path / "run", f"up{workers}", BATCH * 3
+    """Every service as a process, the run to its end, every message recorded; with
+    ``--bus-mode peer`` the services send to each other directly (the router introduces them)."""
+    run_dir, run_id, total = tmp_path / "run", f"up{workers}{bus}", BATCH * 3
     proc = subprocess.Popen(
-        _up_cmd(small_config, run_dir, total, workers, run_id), cwd=tmp_path,
+        [*_up_cmd(small_config, run_dir, total, workers, run_id), "--bus-mode", bus], cwd=tmp_path,
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:
