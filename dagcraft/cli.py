@@ -449,7 +449,7 @@ def _bench_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=["inprocess", "services"], default="inprocess",
                    help="services: in-process vs OS processes over Zenoh, side by side")  # fmt: skip
     p.add_argument("--sim-workers", type=int, default=1)
-    p.add_argument("--bus-mode", choices=["client", "peer"], default="client",
+    p.add_argument("--bus-mode", choices=["client", "peer"], default="client",  # service.BUS_MODES
                    help="services: through the router (client) or directly between them (peer)")  # fmt: skip
     p.add_argument("--run-dir", type=Path, default=None)
     p.add_argument("--overlap", nargs="?", const="thread", default=False,

@@ -124,6 +124,8 @@ class ServiceConfig:
 
 
 _ARG_TYPES = {"str": str, "int": int, "float": float, "int | None": int, "str | None": str}
+BUS_MODES = ("client", "peer")
+_ARG_CHOICES = {"bus_mode": BUS_MODES}  # fields whose flag takes one of a few values
 
 
 def field_docs(cls) -> dict[str, str]:
@@ -152,7 +154,8 @@ def add_arguments(p: argparse.ArgumentParser, *, exclude: tuple[str, ...] = (),
         if str(f.type) == "bool":
             p.add_argument(flag, action="store_true", help=helptext)
         else:
-            p.add_argument(flag, type=_ARG_TYPES[str(f.type)], default=default, help=helptext)
+            p.add_argument(flag, type=_ARG_TYPES[str(f.type)], default=default, help=helptext,
+                           choices=_ARG_CHOICES.get(f.name))  # fmt: skip
 
 
 def config_from_args(args: argparse.Namespace, **overrides) -> ServiceConfig:
@@ -446,7 +449,7 @@ def open_bus(cfg: ServiceConfig, name: str) -> Bus:
     if path is not None:
         log.info("%s: opening the bus from Zenoh config %s", name, path)
         return Bus.connect(cfg.connect, name=name, config_file=path)
-    if cfg.bus_mode not in ("client", "peer"):
+    if cfg.bus_mode not in BUS_MODES:
         raise ValueError(f"bus_mode must be 'client' or 'peer', not {cfg.bus_mode!r}")
     return Bus.connect(cfg.connect, mode=cfg.bus_mode, name=name)
 

@@ -319,3 +319,17 @@ def test_run_in_process_and_up_give_every_run_a_token(monkeypatch: pytest.Monkey
     # the launcher never puts it on a command line
     cfg = launch.with_token(ServiceConfig())
     assert all("from-env" not in " ".join(m.args) for m in launch.members(cfg))
+
+
+def test_an_unknown_bus_mode_is_a_clear_error_before_any_bus_opens(capsys) -> None:
+    """``--bus-mode`` takes client or peer: anything else is an argparse error naming the
+    choices (every service's flags and ``dagcraft up``'s), and a ServiceConfig built in code
+    with another value is a ValueError when its bus would open."""
+    from dagcraft.service import open_bus, parse_service_args
+
+    assert parse_service_args("t", ["--bus-mode", "peer"]).bus_mode == "peer"
+    with pytest.raises(SystemExit):
+        parse_service_args("t", ["--bus-mode", "multicast"])
+    assert "invalid choice: 'multicast'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="bus_mode must be 'client' or 'peer'"):
+        open_bus(ServiceConfig(bus_mode="multicast"), "sim-0")
