@@ -808,6 +808,16 @@ class Bus:
         except zenoh.ZError:  # closing
             return 0
 
+    def peers(self) -> int:
+        """How many Zenoh peers this session has a direct link to now (peer mode: the other
+        services the router introduced; a client has none)."""
+        if self._closed:
+            return 0
+        try:
+            return len(self._session.info.peers_zid())
+        except zenoh.ZError:  # closing
+            return 0
+
     def _on_transport(self, event: zenoh.TransportEvent) -> None:
         if event.transport.whatami == zenoh.WhatAmI.ROUTER:
             self._router_events.append((event.kind == zenoh.SampleKind.PUT, time.time_ns()))

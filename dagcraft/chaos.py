@@ -35,6 +35,7 @@ from typing import Any
 
 from dagcraft.bus import free_port
 from dagcraft.launch import terminate
+from dagcraft.service import BUS_MODES
 from dagcraft.services.monitor.recorder import info
 from dagcraft.soak import count as count_messages
 
@@ -155,12 +156,14 @@ def chaos(minutes: float = 2.0, seed: int = 0, *, config: str = "configs/hrl_ora
           total_steps: int = 3_000_000, every_s: float = 15.0, router: bool = True,
           router_down_s: float = 2.0, sim_workers: int = 1, finish_timeout_s: float = 600.0,
           log_file: str | None = None, run_dir: Path | None = None,
-          by_progress: bool = False) -> dict[str, Any]:  # fmt: skip
+          by_progress: bool = False, bus_mode: str = "client") -> dict[str, Any]:  # fmt: skip
     """Run the schedule on a fresh stack; the figures docs/reliability.md records. With
     ``by_progress`` each kill waits for its share of the budget instead of its second (the
     schedule's ``minutes`` spread over the first 80% of ``total_steps``, read from the
     learner's progress lines): on a host fast enough to spend the budget before the last
-    second of the schedule, every kill still lands while the run goes on."""
+    second of the schedule, every kill still lands while the run goes on. ``bus_mode``: the
+    services' (``dagcraft up --bus-mode``); in peer mode they talk directly and the router only
+    introduces them."""
     started = time.time()
     with tempfile.TemporaryDirectory(prefix="dagcraft-chaos-") as tmp:
         run_dir = Path(run_dir or Path(tmp) / "run")
@@ -173,7 +176,8 @@ def chaos(minutes: float = 2.0, seed: int = 0, *, config: str = "configs/hrl_ora
         cmd = [sys.executable, "-m", "dagcraft.cli", "up", "--config", config, "--run-dir",
                str(run_dir), "--run-id", "chaos", "--connect", rtr.endpoint, "--restart",
                "on-failure", "--total-steps", str(total_steps), "--sim-workers",
-               str(sim_workers), "--metrics-port", "-1", "--dashboard-port", "-1"]  # fmt: skip
+               str(sim_workers), "--metrics-port", "-1", "--dashboard-port", "-1",
+               "--bus-mode", bus_mode]  # fmt: skip
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         lines: list[str] = []
         threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True).start()
@@ -236,6 +240,7 @@ def chaos(minutes: float = 2.0, seed: int = 0, *, config: str = "configs/hrl_ora
         "seed": seed,
         "config": config,
         "total_steps": total_steps,
+        "bus_mode": bus_mode,
         "finished": rc == 0 and reached,
         "launcher_exit_code": rc,
         "kills": done,
@@ -266,12 +271,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--router-down-s", type=float, default=2.0)
     p.add_argument("--sim-workers", type=int, default=1)
     p.add_argument("--log", default=None, help="also write the stack's log here")
+    p.add_argument(
+        "--bus-mode",
+        choices=BUS_MODES,
+        default="client",
+        help="the services' bus mode (dagcraft up --bus-mode)",
+    )
 
 
 def run_from_args(args: argparse.Namespace, json_out: bool = False) -> int:
     result = chaos(args.minutes, args.seed, config=args.config, total_steps=args.total_steps,
                    every_s=args.every_s, router=not args.no_router,
                    router_down_s=args.router_down_s, sim_workers=args.sim_workers,
-                   log_file=args.log)  # fmt: skip
+                   log_file=args.log, bus_mode=args.bus_mode)  # fmt: skip
     print(json.dumps(result) if json_out else json.dumps(result, indent=2))
     return 0 if result["finished"] else 1

@@ -451,7 +451,9 @@ def open_bus(cfg: ServiceConfig, name: str) -> Bus:
         return Bus.connect(cfg.connect, name=name, config_file=path)
     if cfg.bus_mode not in BUS_MODES:
         raise ValueError(f"bus_mode must be 'client' or 'peer', not {cfg.bus_mode!r}")
-    return Bus.connect(cfg.connect, mode=cfg.bus_mode, name=name)
+    bus = Bus.connect(cfg.connect, mode=cfg.bus_mode, name=name)
+    log.info("%s: on the bus in %s mode (router %s)", name, cfg.bus_mode, cfg.connect)
+    return bus
 
 
 MEMPROFILE_ENV = "DAGCRAFT_MEMPROFILE"

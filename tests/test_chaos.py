@@ -7,6 +7,7 @@ router outages be noted in the recording, and the messages lost stay a small fra
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
@@ -38,12 +39,19 @@ def test_work_redone_after_restarts(tmp_path) -> None:
 
 
 @pytest.mark.slow
-def test_a_short_chaos_run_finishes(tmp_path) -> None:
+@pytest.mark.parametrize("bus_mode", ["client", "peer"])
+def test_a_short_chaos_run_finishes(tmp_path, bus_mode) -> None:
     """The kills wait for their share of the budget (``by_progress``), so a fast host that
-    trains 1.5M steps before the schedule's last second still gets every kill."""
+    trains 1.5M steps before the schedule's last second still gets every kill. In peer mode
+    the services talk directly, the router only introduces them: a service restarted while
+    the router is up finds the others again through it."""
     r = chaos(MINUTES, SEED, every_s=EVERY_S, total_steps=1_500_000, run_dir=tmp_path / "run",
-              log_file=str(tmp_path / "stack.log"), by_progress=True)  # fmt: skip
+              log_file=str(tmp_path / "stack.log"), by_progress=True, bus_mode=bus_mode)  # fmt: skip
     log = (tmp_path / "stack.log").read_text()
+    modes = re.findall(r" (\S+): on the bus in (\w+) mode", log)
+    # every service's start, each restart too, opened its bus in the run's mode
+    assert {m for _, m in modes} == {bus_mode}, modes
+    assert len(modes) >= 4 + r["restarts_logged"], (modes, r["restarts_logged"])
     assert r["finished"], (r, log[-3000:])
     killed = [v for k in r["kills"] for v in k["killed"]]
     assert {"sim-0", "commander", "router", "learner", "monitor"} <= set(killed), r["kills"]

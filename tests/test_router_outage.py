@@ -271,3 +271,68 @@ def test_a_router_that_restarts_between_two_heartbeats_is_still_an_outage(tmp_pa
     finally:
         bus.close()
         router.stop()
+
+
+def test_in_peer_mode_an_outage_is_noted_and_the_linked_services_go_on_recording(tmp_path):
+    """Peer mode (``--bus-mode peer``): the router only introduces the services, so once the
+    monitor and a publisher are linked, a router outage stops nothing between them. The
+    outage is still noted, saying so (not "not recorded"), and the recording has no gap."""
+    from dagcraft.bus import Bus, free_port
+    from dagcraft.chaos import RouterProcess
+    from dagcraft.codec import header
+    from dagcraft.proto import pb
+    from dagcraft.service import ServiceConfig, run_service
+    from dagcraft.services.monitor.recorder import info, read_messages
+    from services.monitor.service import PEER_OUTAGE, MonitorService
+
+    router = RouterProcess(free_port())
+    router.start()
+    cfg = ServiceConfig(connect=router.endpoint, run_id="peerout", run_dir=str(tmp_path),
+                        heartbeat_s=0.2, metrics_port=-1, dashboard_port=-1,
+                        router_grace_s=30.0, bus_mode="peer")  # fmt: skip
+    stop, pub_stop = threading.Event(), threading.Event()
+    result: dict = {}
+    mon = threading.Thread(target=lambda: result.setdefault(
+        "monitor", run_service("monitor", cfg, MonitorService, stop, obeys_broadcast_stop=False)),
+        daemon=True)  # fmt: skip
+    key = topics.HEARTBEAT.key("peerout", service="ticker")
+    try:
+        mon.start()
+        pub = Bus.connect(router.endpoint, mode="peer", name="ticker", timeout_s=5)
+        # the monitor's bus and the ticker's link directly (introduced by the router)
+        assert _wait(lambda: pub.peers() >= 1, 15.0), "the router never introduced the peers"
+
+        def tick():
+            while not pub_stop.wait(0.05):
+                try:
+                    pub.publish(key, pb.Heartbeat(header=header("peerout", "ticker"), service="t"))
+                except Exception:  # the bus closing at the end
+                    return
+
+        ticker = threading.Thread(target=tick, daemon=True)
+        ticker.start()
+        time.sleep(1.0)
+        router.kill()
+        t_kill = time.monotonic()
+        time.sleep(2.0)
+        assert pub.peers() >= 1  # the direct link outlived the router
+        router.start()
+        assert _wait(lambda: pub.routers() > 0, 15.0), "the ticker never reconnected"
+        time.sleep(1.0)
+        pub_stop.set()
+        ticker.join(2.0)
+        pub.close()
+    finally:
+        stop.set()
+        mon.join(20.0)
+        pub_stop.set()
+        router.stop()
+    assert result.get("monitor") == 0
+    (segment,) = sorted(tmp_path.glob("segment-*.mcap"))
+    (outage,) = info(segment)["outages"]
+    assert outage["reason"] == PEER_OUTAGE and outage["bus_mode"] == "peer"
+    assert 1.5 <= float(outage["seconds"]) <= time.monotonic() - t_kill
+    stamps = [m.log_time_ns for m in read_messages(segment, [key])]
+    assert len(stamps) > 40
+    gaps = [(b - a) / 1e9 for a, b in itertools.pairwise(stamps)]
+    assert max(gaps) < 1.0, max(gaps)  # no gap where the router was down

@@ -31,6 +31,10 @@ log = logging.getLogger("dagcraft.monitor")
 
 SILENT_AFTER_S = 5.0
 RETRY_S = 10.0  # after a disk error, seconds between attempts to open a new segment
+PEER_OUTAGE = (
+    "no Zenoh router: in peer mode the links between services already introduced "
+    "stayed up and were recorded; a service started meanwhile was not introduced"
+)
 
 
 class MonitorService(Service):
@@ -54,21 +58,27 @@ class MonitorService(Service):
         log.info("recording %s to %s", topics.everything(cfg.run_id), self.recorder.path)
 
     def note_outage(self, start_ns: int, end_ns: int | None) -> None:
-        """A router outage is a gap in the recording (nothing reaches the monitor meanwhile):
-        written into it as a ``dagcraft.outage`` Metadata record (``end_ns`` empty: the
-        recording ended during the outage), so a reader knows the gap is not a quiet run."""
+        """A router outage, written into the recording as a ``dagcraft.outage`` Metadata record
+        (``end_ns`` empty: the recording ended during the outage). As a client of the router
+        (the default) it is a gap: nothing reaches the monitor meanwhile, and a reader knows
+        the gap is not a quiet run. In peer mode the links between services already introduced
+        stay up, so their messages were still recorded (measured in docs/reliability.md); the
+        note says so, and that a service started meanwhile was not introduced."""
         self.outages += 1
         self.ctx.count("recording_gaps")
+        reason = (PEER_OUTAGE if self.cfg.bus_mode == "peer" else
+                  "no Zenoh router: messages published meanwhile were not recorded")  # fmt: skip
         data = {"start_ns": str(start_ns), "end_ns": "" if end_ns is None else str(end_ns),
                 "seconds": "" if end_ns is None else f"{(end_ns - start_ns) / 1e9:.3f}",
-                "router": self.cfg.connect,
-                "reason": "no Zenoh router: messages published meanwhile were not recorded"}  # fmt: skip
+                "router": self.cfg.connect, "bus_mode": self.cfg.bus_mode,
+                "reason": reason}  # fmt: skip
         try:
             self.recorder.add_metadata(OUTAGE_METADATA, data)
         except OSError as exc:
             log.error("could not note the outage in the recording: %s", exc)
-        log.warning("recording gap of %s s noted in %s", data["seconds"] or "?",
-                    self.recorder.path)  # fmt: skip
+        log.warning("%s of %s s noted in %s",
+                    "router outage" if self.cfg.bus_mode == "peer" else "recording gap",
+                    data["seconds"] or "?", self.recorder.path)  # fmt: skip
 
     def _start_dashboard(self):
         """The dashboard server, or None when it is off or its port is taken (the recording
