@@ -19,7 +19,7 @@ WEIGHTS_PROMPTS = ("dag", "report")
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``finetune`` command (and its subcommands) to a ``dagcraft`` subparsers object."""
     from dagcraft.finetune.dataset import DAG_CHECKS, DatasetConfig
-    from dagcraft.finetune.multiworld import KINDS, THESIS_MODES, WorldsConfig
+    from dagcraft.finetune.multiworld import KINDS, STATE_MODES, THESIS_MODES, WorldsConfig
 
     p = subparsers.add_parser("finetune", help="the commander's LoRA/QLoRA fine-tuning (6.9)")
     p.set_defaults(handler=run)
@@ -44,7 +44,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     w.add_argument("--thesis", choices=THESIS_MODES, default=WorldsConfig.thesis,
                    help="the thesis world: held out (default), a training world, or left out")  # fmt: skip
     w.add_argument("--states-per-world", type=int, default=WorldsConfig.states_per_world,
-                   help="states per world and query kind (a phase-stratified sample above it)")  # fmt: skip
+                   help="states per world and query kind (a sample above it: --states)")  # fmt: skip
+    w.add_argument("--states", choices=STATE_MODES, default=WorldsConfig.states,
+                   help="how a world's sample of options examples is drawn: phase (stratified "
+                        "by phase) or balanced (half so, half evening out each subtask's "
+                        "ready/blocked verdicts)")  # fmt: skip
     w.add_argument("--kinds", default=",".join(KINDS),
                    help="query kinds: options (HRL), weights (the Mixing Board)")  # fmt: skip
     w.add_argument("--weights-prompt", choices=WEIGHTS_PROMPTS, default="dag",
@@ -179,7 +183,7 @@ def _world_dataset(args: argparse.Namespace) -> int:
         generate=args.generate or 0, heldout=args.heldout,
         worlds=str(args.worlds) if args.worlds else None,
         heldout_worlds=str(args.heldout_worlds) if args.heldout_worlds else None,
-        thesis=args.thesis, states_per_world=args.states_per_world,
+        thesis=args.thesis, states_per_world=args.states_per_world, states=args.states,
         kinds=[k.strip() for k in args.kinds.split(",") if k.strip()], seed=args.seed,
         dag_check=args.dag_check, weights_dag=args.weights_prompt == "dag",
         weights_check=args.weights_check, weights_check_status=args.weights_check_status,

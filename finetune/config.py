@@ -10,7 +10,7 @@ from importlib import resources
 from pathlib import Path
 
 from dagcraft.finetune.dataset import DAG_CHECKS
-from dagcraft.finetune.multiworld import KINDS, THESIS_MODES
+from dagcraft.finetune.multiworld import KINDS, STATE_MODES, THESIS_MODES
 from dagcraft.yamlpos import ConfigError, Located, build_dataclass, load_file, load_text
 
 TINY = "tiny"
@@ -54,7 +54,11 @@ class FinetuneConfig:
     """Across worlds: the thesis world is ``heldout`` (the general preset), ``train`` or
     ``none``."""
     dataset_states_per_world: int = 32
-    """Across worlds: states per world and query kind (a phase-stratified sample above it)."""
+    """Across worlds: states per world and query kind (a sample above it: ``dataset_states``)."""
+    dataset_states: str = "phase"
+    """Across worlds: how a world's sample of options examples is drawn: ``phase`` (stratified
+    by phase) or ``balanced`` (half so, half evening out each subtask's ready/blocked
+    verdicts); the weights examples keep the phase sample."""
     dataset_kinds: list[str] = field(default_factory=lambda: ["options", "weights"])
     """Across worlds: the query kinds (``options`` for HRL, ``weights`` for the Mixing Board)."""
     dataset_weights_dag: bool = True
@@ -166,7 +170,7 @@ class FinetuneConfig:
             generate=self.dataset_generate or 0, heldout=self.dataset_heldout,
             worlds=self.dataset_worlds, heldout_worlds=self.dataset_heldout_worlds,
             thesis=self.dataset_thesis, states_per_world=self.dataset_states_per_world,
-            kinds=list(self.dataset_kinds), seed=self.dataset_seed,
+            states=self.dataset_states, kinds=list(self.dataset_kinds), seed=self.dataset_seed,
             dag_check=self.dataset_dag_check, weights_dag=self.dataset_weights_dag,
             weights_check=self.dataset_weights_check,
             weights_check_status=self.dataset_weights_check_status,
@@ -194,6 +198,11 @@ class FinetuneConfig:
                 f"must be one of {', '.join(THESIS_MODES)}",
             ),
             (self.dataset_states_per_world >= 1, "dataset_states_per_world", "must be >= 1"),
+            (
+                self.dataset_states in STATE_MODES,
+                "dataset_states",
+                f"must be one of {', '.join(STATE_MODES)}",
+            ),
             (
                 bool(self.dataset_kinds) and set(self.dataset_kinds) <= set(KINDS),
                 "dataset_kinds",

@@ -65,6 +65,7 @@ log = logging.getLogger("dagcraft.finetune")
 
 KINDS = ("options", "weights")
 THESIS_MODES = ("heldout", "train", "none")
+STATE_MODES = ("phase", "balanced")  # WorldsConfig.states
 TRAIN_SEED0 = 1000
 """Generated training world i has the generator seed TRAIN_SEED0 + i (the suite's are 1..8)."""
 HELDOUT_SEED0 = 900_000
@@ -98,7 +99,11 @@ class WorldsConfig:
     training world) or ``none`` (left out; a copy in ``worlds`` is dropped)."""
     states_per_world: int = 32
     """States per world and query kind: every reachable inventory when there are at most this
-    many, else a sample stratified by phase."""
+    many, else a sample (``states``)."""
+    states: str = "phase"
+    """How a world's sample of options examples is drawn: ``phase`` (stratified by phase) or
+    ``balanced`` (half so, half chosen to even out each subtask's ready/blocked verdicts:
+    ``verdict_balanced``). The weights examples keep the phase sample either way."""
     kinds: list[str] = field(default_factory=lambda: list(KINDS))
     """The query kinds: ``options`` (HRL assignments) and ``weights`` (the Mixing Board)."""
     seed: int = 0
@@ -126,6 +131,7 @@ class WorldsConfig:
             (self.heldout >= 0, "heldout", "must be >= 0"),
             (self.thesis in THESIS_MODES, "thesis", f"must be one of {', '.join(THESIS_MODES)}"),
             (self.states_per_world >= 1, "states_per_world", "must be >= 1"),
+            (self.states in STATE_MODES, "states", f"must be one of {', '.join(STATE_MODES)}"),
             (
                 bool(self.kinds) and all(k in KINDS for k in self.kinds),
                 "kinds",
@@ -363,21 +369,76 @@ def check_split(worlds: Sequence[World], train: Iterable[dict], *, thesis: str =
 # ---- states ----------------------------------------------------------------------------------
 
 
-def select_states(spec: WorldSpec, cap: int, rng: random.Random) -> list[tuple[int, int]]:
+def select_states(spec: WorldSpec, cap: int, rng: random.Random,
+                  mode: str = "phase") -> list[tuple[int, int]]:  # fmt: skip
     """(inventory, phase) pairs: every reachable inventory when there are at most ``cap``, else
-    ``cap`` of them drawn round-robin over the phases (each phase's states in a shuffled order),
-    so every phase is represented before any gets a second state."""
+    ``cap`` of them. ``phase``: drawn round-robin over the phases (each phase's states in a
+    shuffled order), so every phase is represented before any gets a second state.
+    ``balanced``: half of them so, the other half chosen for the checklist's verdicts
+    (:func:`verdict_balanced`: a state may come up to 3 times, each drawn anew)."""
     by_phase = phases(spec)
     total = sum(len(v) for v in by_phase.values())
     if total <= cap:
         return [(b, p) for p, states in by_phase.items() for b in states]
     queues = {p: rng.sample(states, len(states)) for p, states in by_phase.items()}
+    n_phase = cap if mode == "phase" else cap - cap // 2
     out: list[tuple[int, int]] = []
-    while len(out) < cap:
+    while len(out) < n_phase:
         for p in by_phase:
-            if queues[p] and len(out) < cap:
+            if queues[p] and len(out) < n_phase:
                 out.append((queues[p].pop(), p))
+    if mode == "balanced":
+        pool = [b for states in by_phase.values() for b in states]
+        more = verdict_balanced(spec, pool, [b for b, _ in out], cap - len(out), rng)
+        out += [(b, phase_of(spec, b)) for b in more]
     return sorted(out, key=lambda bp: (bp[1], bp[0]))
+
+
+def verdicts(spec: WorldSpec, bits: int) -> list[int]:
+    """Per subtask with needs: +1 when the checklist calls it ready in ``bits`` (every need had,
+    its item not), -1 blocked, 0 done (no verdict)."""
+    out = []
+    for s in spec.subtasks:
+        if not s.requires:
+            continue  # no needs: ready until done, its verdict never varies
+        if bits >> spec.item_index[s.produces] & 1:
+            out.append(0)
+        else:
+            req = spec.bits(s.requires)
+            out.append(1 if bits & req == req else -1)
+    return out
+
+
+def verdict_balanced(spec: WorldSpec, pool: Sequence[int], chosen: Sequence[int], n: int,
+                     rng: random.Random, repeats: int = 3) -> list[int]:  # fmt: skip
+    """``n`` more states of ``pool``, picked one at a time: each the state whose verdicts
+    (:func:`verdicts`) side most with each subtask's rarer verdict so far (ties broken at
+    random), a state at most ``repeats`` times in all (``chosen`` included: a repeat is drawn
+    again, its augmentations differ). Drawn by phase alone, a subtask with several needs is
+    ready in few states (in the walk adapter's data 9% of its checklist lines with 3 needs, 3%
+    with 4, 7% for the goal), and the model learned to call such lines blocked whatever
+    their counts (docs/finetune.md); the few states where they are ready are what these
+    picks add."""
+    if not pool or n <= 0:
+        return []
+    order = list(pool)
+    rng.shuffle(order)  # argmax takes the first best: ties broken at random
+    index = {b: i for i, b in enumerate(order)}
+    table = np.array([verdicts(spec, b) for b in order], dtype=np.int64).reshape(len(order), -1)
+    tally = np.zeros(table.shape[1], dtype=np.int64)  # per subtask: ready - blocked lines
+    left = np.full(len(order), repeats, dtype=np.int64)
+    for b in chosen:
+        tally += table[index[b]]
+        left[index[b]] -= 1
+    out: list[int] = []
+    while len(out) < n and left.max() > 0:
+        score = table @ -np.sign(tally)  # +1 per subtask whose rarer verdict the state has
+        score[left <= 0] = np.iinfo(np.int64).min
+        i = int(np.argmax(score))
+        left[i] -= 1
+        out.append(order[i])
+        tally += table[i]
+    return out
 
 
 # ---- the weights query -----------------------------------------------------------------------
@@ -529,12 +590,16 @@ def world_examples(world: World, cfg: WorldsConfig) -> list[dict]:
     spec = world.spec
     rng = random.Random(f"{cfg.seed}:{spec.name}")
     states = select_states(spec, cfg.states_per_world, rng)
+    # ``balanced`` draws the options examples' states only: their checklist's ready/blocked
+    # verdicts are what it evens out; the weights examples keep the phase sample
+    opt_states = (states if cfg.states == "phase" else
+                  select_states(spec, cfg.states_per_world, rng, cfg.states))  # fmt: skip
     dcfg = cfg.dataset_config()
     common = {"world": spec.name, "world_seed": world.seed, "vocab": world.vocab,
               "role": world.role, "thesis": world.thesis, **world_traits(spec)}  # fmt: skip
     out = []
     if "options" in cfg.kinds:
-        for bits, phase in states:
+        for bits, phase in opt_states:
             ex = draw_example(spec, bits, phase, rng, dcfg)
             rec = ex.to_json()
             rec["meta"] = {"kind": "options", **common, **rec["meta"]}

@@ -5,11 +5,13 @@ and stratified per-world sample, the breakdown from the examples' meta, and `fin
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import random
 import re
 import shutil
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -305,6 +307,58 @@ def test_per_world_sampling_is_seeded_and_stratified(suite_records):
 
 def records_of(records, world):
     return [r["meta"] for r in records if r["meta"]["world"] == world]
+
+
+def _ready_share(spec, states, min_needs: int) -> float:
+    """Of the checklist lines of subtasks with >= ``min_needs`` needs, the share called ready."""
+    subs = [s for s in spec.subtasks if s.requires]
+    lines = [v for b, _ in states for s, v in zip(subs, mw.verdicts(spec, b), strict=True)
+             if v and len(s.requires) >= min_needs]  # fmt: skip
+    return sum(v > 0 for v in lines) / len(lines)
+
+
+def test_balanced_states_even_out_the_verdicts_of_subtasks_with_several_needs():
+    """``states: balanced`` keeps half a phase sample and picks the rest for the verdicts:
+    subtasks with several needs, mostly blocked in a phase sample, are called ready more
+    often (the walk adapter called such lines blocked whatever their counts), the goal too."""
+    spec = parse_world_text(generate_text(GenParams(seed=5, agents=3, depth=5, branches=3,
+                                                    traps=1)))  # fmt: skip
+    reach = {b for v in mw.phases(spec).values() for b in v}
+    assert len(reach) > 64
+    phase = mw.select_states(spec, 32, random.Random(0), "phase")
+    balanced = mw.select_states(spec, 32, random.Random(0), "balanced")
+    assert balanced == mw.select_states(spec, 32, random.Random(0), "balanced")  # seeded
+    assert len(balanced) == 32 and {b for b, _ in balanced} <= reach
+    assert max(Counter(b for b, _ in balanced).values()) <= 3  # a state at most 3 times
+    assert all(p == mw.phase_of(spec, b) for b, p in balanced)
+    # the first half is a phase sample's own first half (the same draws)
+    assert set(mw.select_states(spec, 16, random.Random(0), "phase")) <= set(balanced)
+    assert _ready_share(spec, balanced, 2) >= _ready_share(spec, phase, 2) + 0.05
+    assert _ready_share(spec, balanced, 3) >= 1.5 * _ready_share(spec, phase, 3)
+    goal = spec.subtask_by_name[spec.goal_subtasks[0]]
+    ready = [sum(goal in spec.available(b) for b, _ in st) for st in (phase, balanced)]
+    assert ready[1] > ready[0], ready
+    # a world with at most the cap reachable states: all of them, either way
+    assert mw.select_states(THESIS, 32, random.Random(0), "balanced") == mw.select_states(
+        THESIS, 32, random.Random(0), "phase"
+    )
+
+
+def test_balanced_states_change_the_options_examples_only():
+    bits = lambda rs, k: [r["meta"]["bits"] for r in rs if r["meta"]["kind"] == k]  # noqa: E731
+    changed = 0
+    for world in mw.collect_worlds(SMALL)[:3]:
+        base = mw.world_examples(world, SMALL)
+        bal = mw.world_examples(world, dataclasses.replace(SMALL, states="balanced"))
+        assert bits(bal, "weights") == bits(base, "weights")  # the phase sample's states
+        assert len(bits(bal, "options")) == len(bits(base, "options"))
+        changed += sorted(bits(bal, "options")) != sorted(bits(base, "options"))
+    assert changed >= 1
+
+
+def test_a_bad_states_mode_is_refused():
+    with pytest.raises(ValueError, match="states: must be one of phase, balanced"):
+        mw.WorldsConfig(generate=1, states="deep").validate()
 
 
 def test_the_breakdown_comes_from_the_meta():
