@@ -554,17 +554,18 @@ def summarize_seeds(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def bench_services(
-    cfg, *, max_steps: int, sim_workers: int = 1, config_path: str, bus_mode: str = "client"
+    cfg, *, max_steps: int, sim_workers: int = 1, config_path: str, bus_mode: str = "auto"
 ) -> dict[str, Any]:
     """In-process vs services (OS processes over Zenoh) on the same config, one after the other
     in one run: env-steps/s of each measured over the updates after the first two (warm-up).
-    ``bus_mode``: the services' (``ServiceConfig.bus_mode``)."""
+    ``bus_mode``: the services' (``dagcraft up --bus-mode``; auto is peer on the embedded
+    router)."""
     import json as _json
     import tempfile
     from pathlib import Path
 
     from dagcraft.launch import up
-    from dagcraft.service import ServiceConfig
+    from dagcraft.service import ServiceConfig, resolve_bus_mode
     from dagcraft.train import build_trainer
 
     cfg = dataclasses.replace(
@@ -591,7 +592,7 @@ def bench_services(
         "config": cfg.name,
         "max_steps": max_steps,
         "sim_workers": sim_workers,
-        "bus_mode": bus_mode,
+        "bus_mode": resolve_bus_mode(svc_cfg).bus_mode if bus_mode == "auto" else bus_mode,
         "inprocess_env_steps_per_s": round(inproc),
         "services_env_steps_per_s": round(services),
         "ratio": round(services / inproc, 3) if inproc else None,

@@ -256,7 +256,8 @@ def endpoint(port: int, host: str = DEFAULT_HOST) -> str:
     return check_endpoint(f"tcp/{host}:{int(port)}")
 
 
-def _is_loopback(ep: str) -> bool:
+def is_loopback(ep: str) -> bool:
+    """Whether the endpoint ``tcp/HOST:PORT`` names this host (localhost or a loopback IP)."""
     host = ep[len("tcp/") : ep.rindex(":")].strip("[]")
     if host == "localhost":
         return True
@@ -353,7 +354,7 @@ def _check_config(cfg: dict[str, Any]) -> None:
     if gossip.get("enabled") is not False:
         if gossip.get("multihop") is not False:
             raise ValueError("gossip scouting may only be enabled with multihop=false")
-        outside = [ep for ep in eps["listen"] if not _is_loopback(ep)]
+        outside = [ep for ep in eps["listen"] if not is_loopback(ep)]
         if outside:
             raise ValueError(
                 f"gossip scouting would advertise non-loopback listeners {outside}; "
@@ -601,7 +602,7 @@ class Router:
             else:
                 self.endpoint = endpoint(int(port) if port else free_port(host), host)
             if gossip is None:
-                gossip = _is_loopback(self.endpoint)
+                gossip = is_loopback(self.endpoint)
             self.config_text = config_json(
                 mode="router", listen=[self.endpoint], gossip=gossip, extra=extra
             )
@@ -781,7 +782,7 @@ class Bus:
                     f"no Zenoh router answered at {ep} within {timeout_s:g} s ({e.__cause__ or e})"
                 ) from e
         listens = _endpoints(listen, "listen") if listen is not None else [endpoint(free_port())]
-        gossip = bool(listens) and all(_is_loopback(x) for x in listens)
+        gossip = bool(listens) and all(is_loopback(x) for x in listens)
         config = zenoh_config(mode="peer", listen=listens, connect=[ep], extra=extra, gossip=gossip)
         bus = cls(config, max_payload_bytes=max_payload_bytes, name=label)
         if not wait_for(lambda: bus._session.info.routers_zid(), timeout_s, 0.005):

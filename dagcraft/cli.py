@@ -252,9 +252,11 @@ _UP_EXCLUDE = ("worker", "token", "connect")
 
 
 def _up_args(p: argparse.ArgumentParser) -> None:
-    from dagcraft.service import add_arguments
+    from dagcraft.service import LAUNCHER_BUS_MODES, add_arguments
 
-    add_arguments(p, exclude=_UP_EXCLUDE, defaults={"run_id": None})
+    # auto: peer when the router is on this host (the embedded one, or --connect to loopback)
+    add_arguments(p, exclude=_UP_EXCLUDE, defaults={"run_id": None, "bus_mode": "auto"},
+                  choices={"bus_mode": LAUNCHER_BUS_MODES})  # fmt: skip
     p.add_argument("--connect", default=None,
                    help="join an external Zenoh router (tcp/HOST:PORT) instead of starting one")  # fmt: skip
     p.add_argument("--restart", choices=["no", "on-failure"], default="no",
@@ -449,8 +451,9 @@ def _bench_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=["inprocess", "services"], default="inprocess",
                    help="services: in-process vs OS processes over Zenoh, side by side")  # fmt: skip
     p.add_argument("--sim-workers", type=int, default=1)
-    p.add_argument("--bus-mode", choices=["client", "peer"], default="client",  # service.BUS_MODES
-                   help="services: through the router (client) or directly between them (peer)")  # fmt: skip
+    p.add_argument("--bus-mode", choices=["auto", "client", "peer"], default="auto",  # service.LAUNCHER_BUS_MODES
+                   help="services: through the router (client) or directly between them (peer; "
+                        "auto, the default: peer, the router being on this host)")  # fmt: skip
     p.add_argument("--run-dir", type=Path, default=None)
     p.add_argument("--overlap", nargs="?", const="thread", default=False,
                    choices=["thread", "process"],

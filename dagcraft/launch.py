@@ -29,6 +29,7 @@ from dagcraft.service import (
     ServiceConfig,
     control_token,
     open_bus,
+    resolve_bus_mode,
     service_argv,
 )
 
@@ -124,7 +125,8 @@ def up(cfg: ServiceConfig, *, connect: str | None = None, ready_timeout_s: float
     """Run every service as an OS process until the learner finishes (exit 0), one dies
     unexpectedly (exit 1, after stopping the rest) or Ctrl-C (exit 130)."""
     with ExitStack() as stack:
-        cfg = _with_router(stack, with_token(cfg), connect)
+        cfg = resolve_bus_mode(_with_router(stack, with_token(cfg), connect))
+        log.info("services in %s mode on the router %s", cfg.bus_mode, cfg.connect)
         bus = stack.enter_context(open_bus(cfg, "launcher"))  # its Zenoh config file, if any
         watch = HeartbeatWatch(bus, cfg.run_id)
         stack.callback(watch.close)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dagcraft import health, metrics, topics
-from dagcraft.bus import Bus, warn_once
+from dagcraft.bus import Bus, is_loopback, warn_once
 from dagcraft.codec import header
 from dagcraft.config import TrainConfig, load_config
 from dagcraft.proto import pb
@@ -50,7 +50,8 @@ class ServiceConfig:
     """How a service joins the bus: 'client' (every message goes through the router) or 'peer'
     (each service also listens on a free 127.0.0.1 port and, introduced by the router, sends
     to the others directly: one hop instead of two; one host only). A Zenoh config file, when
-    given, decides instead."""
+    given, decides instead. ``dagcraft up`` takes 'auto' too, its default: peer when the router
+    is on this host, client otherwise (a service started alone, e.g. in compose: client)."""
     run_id: str = "run"
     """Run id: the second chunk of every key; recordings go to runs/<run_id>/."""
     worker: int = 0
@@ -125,6 +126,8 @@ class ServiceConfig:
 
 _ARG_TYPES = {"str": str, "int": int, "float": float, "int | None": int, "str | None": str}
 BUS_MODES = ("client", "peer")
+#: ``dagcraft up``'s: ``auto`` is peer when the router is on this host, else client
+LAUNCHER_BUS_MODES = ("auto", *BUS_MODES)
 _ARG_CHOICES = {"bus_mode": BUS_MODES}  # fields whose flag takes one of a few values
 
 
@@ -141,9 +144,10 @@ def field_docs(cls) -> dict[str, str]:
 
 
 def add_arguments(p: argparse.ArgumentParser, *, exclude: tuple[str, ...] = (),
-                  defaults: dict | None = None) -> None:  # fmt: skip
+                  defaults: dict | None = None, choices: dict | None = None) -> None:  # fmt: skip
     """One ``--flag`` per ServiceConfig field (its docstring as the help), but ``exclude``;
-    ``defaults`` overrides a field's default (what ``dagcraft up`` shows differently)."""
+    ``defaults`` and ``choices`` override a field's default and allowed values (what ``dagcraft
+    up`` takes differently)."""
     docs = field_docs(ServiceConfig)
     for f in dataclasses.fields(ServiceConfig):
         if f.name in exclude:
@@ -154,8 +158,9 @@ def add_arguments(p: argparse.ArgumentParser, *, exclude: tuple[str, ...] = (),
         if str(f.type) == "bool":
             p.add_argument(flag, action="store_true", help=helptext)
         else:
+            allowed = (choices or {}).get(f.name, _ARG_CHOICES.get(f.name))
             p.add_argument(flag, type=_ARG_TYPES[str(f.type)], default=default, help=helptext,
-                           choices=_ARG_CHOICES.get(f.name))  # fmt: skip
+                           choices=allowed)  # fmt: skip
 
 
 def config_from_args(args: argparse.Namespace, **overrides) -> ServiceConfig:
@@ -440,6 +445,18 @@ def zenoh_config_path(cfg: ServiceConfig, name: str) -> str | None:
         return None
     kind = name.split("-", 1)[0]
     return template.replace("{service}", kind)
+
+
+def resolve_bus_mode(cfg: ServiceConfig) -> ServiceConfig:
+    """``bus_mode: auto`` (the launcher's default) made concrete: ``peer`` when the router
+    ``cfg.connect`` names is on this host (a loopback endpoint) and no Zenoh config file is
+    configured, else ``client``. Peer mode sends between services directly (one host: each
+    listens on a loopback port); a router elsewhere, or a config file's own endpoints, keep
+    every message going through the router."""
+    if cfg.bus_mode != "auto":
+        return cfg
+    local = is_loopback(cfg.connect) and zenoh_config_path(cfg, "launcher") is None
+    return dataclasses.replace(cfg, bus_mode="peer" if local else "client")
 
 
 def open_bus(cfg: ServiceConfig, name: str) -> Bus:

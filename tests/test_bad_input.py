@@ -333,3 +333,37 @@ def test_an_unknown_bus_mode_is_a_clear_error_before_any_bus_opens(capsys) -> No
     assert "invalid choice: 'multicast'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="bus_mode must be 'client' or 'peer'"):
         open_bus(ServiceConfig(bus_mode="multicast"), "sim-0")
+    # a service alone takes no 'auto' (only the launcher resolves it)
+    with pytest.raises(SystemExit):
+        parse_service_args("t", ["--bus-mode", "auto"])
+    with pytest.raises(ValueError, match="bus_mode must be 'client' or 'peer'"):
+        open_bus(ServiceConfig(bus_mode="auto"), "sim-0")
+
+
+def test_the_launchers_auto_bus_mode_is_peer_on_this_host_only(tmp_path, monkeypatch) -> None:
+    """``dagcraft up`` defaults to ``--bus-mode auto``: peer when its router is on this host
+    (the embedded one, or --connect to a loopback endpoint), client for a router elsewhere or
+    when a Zenoh config file decides; what the services get is the resolved mode."""
+    from dagcraft.cli import build_parser
+    from dagcraft.service import resolve_bus_mode
+
+    monkeypatch.delenv("DAGCRAFT_ZENOH_CONFIG", raising=False)
+    up = build_parser("up").parse_args(["up"])
+    assert up.bus_mode == "auto"
+    assert build_parser("up").parse_args(["up", "--bus-mode", "client"]).bus_mode == "client"
+    auto = ServiceConfig(bus_mode="auto")
+    assert resolve_bus_mode(auto).bus_mode == "peer"  # tcp/127.0.0.1:7447
+    for ep in ("tcp/localhost:7447", "tcp/[::1]:7447"):
+        assert resolve_bus_mode(dataclasses.replace(auto, connect=ep)).bus_mode == "peer"
+    far = dataclasses.replace(auto, connect="tcp/10.1.2.3:7447")
+    assert resolve_bus_mode(far).bus_mode == "client"
+    filed = dataclasses.replace(auto, zenoh_config=str(tmp_path / "client-{service}.json5"))
+    assert resolve_bus_mode(filed).bus_mode == "client"
+    # an explicit mode is kept
+    assert resolve_bus_mode(dataclasses.replace(far, bus_mode="peer")).bus_mode == "peer"
+    assert resolve_bus_mode(ServiceConfig(bus_mode="client")).bus_mode == "client"
+    # the launcher hands the resolved mode to every service on its command line
+    from dagcraft import launch
+
+    peer = resolve_bus_mode(auto)
+    assert all("--bus-mode" in m.args and "peer" in m.args for m in launch.members(peer))
