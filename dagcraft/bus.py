@@ -802,20 +802,19 @@ class Bus:
     def routers(self) -> int:
         """How many Zenoh routers this session is connected to now (0 during a router outage:
         Zenoh retries by itself and re-declares the subscriptions when one is back)."""
-        if self._closed:
-            return 0
-        try:
-            return len(self._session.info.routers_zid())
-        except zenoh.ZError:  # closing
-            return 0
+        return self._linked(lambda info: info.routers_zid())
 
     def peers(self) -> int:
         """How many Zenoh peers this session has a direct link to now (peer mode: the other
         services the router introduced; a client has none)."""
+        return self._linked(lambda info: info.peers_zid())
+
+    def _linked(self, zids) -> int:
+        """How many ids ``zids(session.info)`` lists now; 0 once the bus is closed or closing."""
         if self._closed:
             return 0
         try:
-            return len(self._session.info.peers_zid())
+            return len(zids(self._session.info))
         except zenoh.ZError:  # closing
             return 0
 

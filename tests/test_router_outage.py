@@ -150,11 +150,26 @@ def _wait(pred, timeout_s: float) -> bool:
     return False
 
 
+def _start_ticker(pub, key: str, run_id: str, stop: threading.Event) -> threading.Thread:
+    """A thread publishing a heartbeat on ``key`` every 50 ms until ``stop`` (or the bus closes)."""
+    from dagcraft.codec import header
+    from dagcraft.proto import pb
+
+    def tick():
+        while not stop.wait(0.05):
+            try:
+                pub.publish(key, pb.Heartbeat(header=header(run_id, "ticker"), service="t"))
+            except Exception:  # the bus closing at the end
+                return
+
+    thread = threading.Thread(target=tick, daemon=True)
+    thread.start()
+    return thread
+
+
 def test_an_outage_is_a_noted_gap_and_a_router_that_stays_away_ends_the_service(tmp_path):
     from dagcraft.bus import Bus, free_port
     from dagcraft.chaos import RouterProcess
-    from dagcraft.codec import header
-    from dagcraft.proto import pb
     from dagcraft.service import ROUTER_GONE, Service, ServiceConfig, run_service
     from dagcraft.services.monitor.recorder import info, read_messages
     from services.monitor.service import MonitorService
@@ -175,15 +190,7 @@ def test_an_outage_is_a_noted_gap_and_a_router_that_stays_away_ends_the_service(
         pub = Bus.connect(router.endpoint, name="ticker", timeout_s=5)
         key = topics.HEARTBEAT.key("outage", service="ticker")
 
-        def tick():
-            while not pub_stop.wait(0.05):
-                try:
-                    pub.publish(key, pb.Heartbeat(header=header("outage", "ticker"), service="t"))
-                except Exception:  # the bus closing at the end
-                    return
-
-        ticker = threading.Thread(target=tick, daemon=True)
-        ticker.start()
+        ticker = _start_ticker(pub, key, "outage", pub_stop)
         time.sleep(1.0)
         router.kill()
         t_kill = time.monotonic()
@@ -279,8 +286,6 @@ def test_in_peer_mode_an_outage_is_noted_and_the_linked_services_go_on_recording
     outage is still noted, saying so (not "not recorded"), and the recording has no gap."""
     from dagcraft.bus import Bus, free_port
     from dagcraft.chaos import RouterProcess
-    from dagcraft.codec import header
-    from dagcraft.proto import pb
     from dagcraft.service import ServiceConfig, run_service
     from dagcraft.services.monitor.recorder import info, read_messages
     from services.monitor.service import PEER_OUTAGE, MonitorService
@@ -302,15 +307,7 @@ def test_in_peer_mode_an_outage_is_noted_and_the_linked_services_go_on_recording
         # the monitor's bus and the ticker's link directly (introduced by the router)
         assert _wait(lambda: pub.peers() >= 1, 15.0), "the router never introduced the peers"
 
-        def tick():
-            while not pub_stop.wait(0.05):
-                try:
-                    pub.publish(key, pb.Heartbeat(header=header("peerout", "ticker"), service="t"))
-                except Exception:  # the bus closing at the end
-                    return
-
-        ticker = threading.Thread(target=tick, daemon=True)
-        ticker.start()
+        ticker = _start_ticker(pub, key, "peerout", pub_stop)
         time.sleep(1.0)
         router.kill()
         t_kill = time.monotonic()
